@@ -13,15 +13,20 @@ Residuals are *relative with a floor*::
 per sample and RGB channel, so that a highlight 1000x brighter than the diffuse floor weighs no
 more than it, while near-black pixels cannot dominate either.
 
-Structure choice: the two bases (dielectric, metal) are fitted first (multi-start over
-``specular_roughness``), then layers are added greedily, one at a time, each warm-started from
-the current best fit, while the Bayesian information criterion
+Structure choice: the two bases (dielectric, metal; each with anisotropy, and with emission when
+unlit pixels glow) are fitted first, then layers are added greedily, one at a time, each
+warm-started from the current best fit, while the Bayesian information criterion
 
-    BIC = m * log(max(2 * cost / m, (16 eps)^2)) + k * log(m)   (m residuals, k free parameters,
-                                                                  cost = ½‖r‖², eps of the dtype)
+    BIC = m * log(max(2 * cost / m, s_min^2)) + k * log(m)   (m residuals, k free parameters,
+                                                              cost = ½‖r‖²)
 
-decreases by more than ``BIC_MARGIN``.  Every candidate and its score is recorded.  A layer whose
-weight ends on 0 is removed from the chosen structure (its inputs are then disabled).
+decreases by more than ``BIC_MARGIN``.  ``s_min = max(16 eps, SIGNIFICANCE)`` (eps of the dtype):
+a fit already below it is not improved by more structure, so the search stops there.  Every
+candidate and its score is recorded.  A layer whose weight ends on 0 is removed from the chosen
+structure (its inputs are then disabled).  Where the problem has known local minima the
+candidate starts from several points (``specular_roughness`` for the bases, the coat's and
+fuzz's roughness, the film's thickness and IOR); each start runs ``SCREEN_STEPS`` steps and only
+the best goes on to convergence.
 
 Parameters a reflection-only capture cannot determine are never invented: transmission,
 subsurface, opacity and the thin-walled flag keep their given (default) values and are
@@ -33,7 +38,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -70,11 +78,24 @@ UNOBSERVABLE_PREFIXES = ("transmission_", "subsurface_")
 """Reflection-only data say nothing about the interior: these are never fitted unless asked."""
 
 BIC_MARGIN = 10.0
+SIGNIFICANCE = 5e-4
+"""Relative RMSE below which a better fit is not evidence for more structure: the BIC's residual
+variance is floored at ``SIGNIFICANCE²`` (and at the dtype's rounding level), so differences between
+renderers or tabulated lobes of this size never buy a layer, and the layer search stops as soon as
+a structure fits this well."""
 SEARCH_SAMPLES = 6000
 """Structure search and multi-start run on a fixed random subset of at most this many samples; the
 chosen structure is then refined on all samples from the search's result (coarse to fine)."""
-ROUGHNESS_STARTS = (0.05, 0.15, 0.3, 0.5, 0.8)
-FILM_STARTS = (0.15, 0.35, 0.55, 0.8)
+SCREEN_STEPS = 8
+"""Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
+twice as many more, and only the lowest-cost one goes on to convergence (successive halving)."""
+ROUGHNESS_STARTS = (0.02, 0.1, 0.25, 0.5, 0.8)
+LAYER_STARTS = {
+    "coat": [{"coat_roughness": r} for r in (0.03, 0.2, 0.5)],
+    "fuzz": [{"fuzz_roughness": r} for r in (0.3, 0.7)],
+    # thin film: see _film_starts (a grid search of the film's optical thickness first)
+    "thin_film": "film grid",
+}
 
 
 # ------------------------------------------------------------------------------------------ problem
@@ -113,14 +134,87 @@ class _SampleView:
 
 
 @eqx.filter_jit
-def _run(problem: _Problem, u0, solver: str, max_steps: int, rtol: float, atol: float):
-    """One solve; returns (u, cost, converged, steps, JᵀJ at u or None)."""
-    sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol)
+def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rtol: float, atol: float):
+    """One solve of at most ``budget`` steps (a traced integer: ``lm`` only; the others run to
+    ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
+    (u, cost, converged, steps, JᵀJ at u or None, final damping)."""
+    sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
+                lambda_init=damping, box=problem.partition.box(u0.dtype))
     ok = sol.result == optx.RESULTS.successful
-    if solver == "lm":  # the solver's own state holds the cost and JᵀJ of its last accepted point
-        return sol.value, sol.stats["cost"], ok, sol.stats["num_steps"], sol.stats["jtj"]
+    if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
+        return sol.value, sol.stats["cost"], ok, sol.stats["num_steps"], sol.stats["jtj"], sol.stats["lambda"]
     r = problem(sol.value)
-    return sol.value, 0.5 * jnp.sum(r * r), ok, sol.stats["num_steps"], None
+    return sol.value, 0.5 * jnp.sum(r * r), ok, sol.stats["num_steps"], None, damping
+
+
+FILM_GRID_IOR = (1.3, 1.6, 2.0, 2.5)
+FILM_GRID_THICKNESS = tuple(float(t) for t in np.linspace(0.05, 1.0, 48))
+"""(µm) from above the 30 nm where the film fades out: a vanishing film would merely win the grid
+back for the warm start, which was fitted without one."""
+FILM_START_IOR = (1.4, 2.0, 2.6)
+
+
+@eqx.filter_jit
+def _grid_costs(problem: "_Problem", values, names: Tuple[str, ...], grid):
+    """½‖r‖² at each row of ``grid`` (G, len(names)), the named values replaced by the row."""
+
+    def one(row):
+        v = dict(values)
+        for i, n in enumerate(names):
+            v[n] = row[i]
+        r = (problem.predict(v) - problem.observed) * problem.weight
+        return 0.5 * jnp.sum(r * r)
+
+    return jax.lax.map(one, grid, batch_size=16)
+
+
+def _film_starts(problem: "_Problem", values: Mapping[str, Any], dtype) -> List[Dict[str, float]]:
+    """Starts for a thin film: its cost depends on the optical thickness n·d in narrow basins (one per
+    interference order) and on the IOR in wider ones, so the optical thickness comes from a grid of
+    the cost (forward evaluations only, everything else at its warm value, the film at full
+    weight), and the LM starts at the two best optical thicknesses with three IORs each."""
+    grid = np.array([(n, d) for n in FILM_GRID_IOR for d in FILM_GRID_THICKNESS])
+    v = _as_dtype_values({**values, "thin_film_weight": 1.0}, dtype)
+    costs = np.asarray(_grid_costs(problem, v, ("thin_film_ior", "thin_film_thickness"), jnp.asarray(grid, dtype)))
+    optical = grid[:, 0] * grid[:, 1]
+    best: List[float] = []
+    for i in np.argsort(np.where(np.isfinite(costs), costs, np.inf)):
+        if all(abs(optical[i] - b) > 0.05 for b in best):
+            best.append(float(optical[i]))
+        if len(best) == 2:
+            break
+    return [{"thin_film_ior": n, "thin_film_thickness": nd / n} for nd in best for n in FILM_START_IOR]
+
+
+PROGRESS_STEPS = 15
+"""A long solve runs in pieces of this many steps (continuing with the damping it had reached),
+with a progress line after each."""
+
+
+def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: int, rtol: float, atol: float,
+                     dtype, label: Optional[str], say: Callable[[str], None], damping: float = 1e-3,
+                     cancelled: Callable[[], bool] = lambda: False):
+    """Up to ``steps`` solver steps from u0; returns (u, cost, converged, steps, JᵀJ or None, damping).
+
+    ``lm`` runs in pieces of :data:`PROGRESS_STEPS` steps (one compiled function: the budget and the
+    damping are traced) and reports each piece through ``say`` when ``label`` is given; converged
+    means that the solver stopped on its own tolerances before the budget ran out.  ``cancelled()``
+    is asked between pieces: when it says so the solve ends there, unconverged.
+    """
+    if solver != "lm":
+        u, cost, ok, n, jtj, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype), solver,
+                                      max_steps, rtol, atol)
+        return u, float(cost), bool(ok), int(n), jtj, damping
+    done, u, t0 = 0, u0, time.perf_counter()
+    while True:
+        budget = min(PROGRESS_STEPS if label else steps, steps - done)
+        u, cost, _, n, jtj, lam = _run(problem, u, jnp.asarray(budget), jnp.asarray(damping, dtype), solver,
+                                       max_steps, rtol, atol)
+        done, cost, damping = done + int(n), float(cost), float(lam)
+        finished = int(n) < budget
+        if finished or done >= steps or not math.isfinite(cost) or cancelled():
+            return u, cost, finished and math.isfinite(cost), done, jtj, damping
+        say(f"  {label}: step {done}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
 
 
 @eqx.filter_jit
@@ -208,8 +302,10 @@ class FitResult:
                  "converged": c.converged, "iterations": c.iterations, "seconds": round(c.seconds, 3)}
                 for c in self.candidates
             ],
-            "criterion": f"BIC = m log(max(2 cost / m, (16 eps)^2)) + k log m, layer kept when BIC falls by > "
-                         f"{BIC_MARGIN}; search on <= {SEARCH_SAMPLES} samples, refined on all",
+            "criterion": f"BIC = m log(max(2 cost / m, max(16 eps, {SIGNIFICANCE})^2)) + k log m, layer kept "
+                         f"when BIC falls by > {BIC_MARGIN}; search on <= {SEARCH_SAMPLES} samples (multi-starts "
+                         f"screened for {SCREEN_STEPS} steps), refined on all unless the search's fit is already "
+                         f"below the floor",
             "residual": "relative: (pred - obs) / (|obs| + 0.01 mean|obs_c| + 1e-6)",
             "warnings": list(self.warnings),
         }
@@ -415,18 +511,21 @@ def fit(
         subset = (np.sort(np.random.default_rng(0).choice(len(samples), SEARCH_SAMPLES, replace=False))
                   if coarse else everything)
         arrays_search = arrays_of(subset) if coarse else arrays
-        variance_floor = (16.0 * float(jnp.finfo(jdt).eps)) ** 2
+        variance_floor = max(16.0 * float(jnp.finfo(jdt).eps), SIGNIFICANCE) ** 2
         tol_r = rtol if rtol is not None else (1e-5 if dtype == "float32" else 1e-9)
         tol_a = atol if atol is not None else (1e-6 if dtype == "float32" else 1e-10)
         m = int(obs.size)
-        compile_time = 0.0
+        compile_spans: List[Tuple[float, float]] = []  # first calls (compile included), maybe overlapping
         history: List[Tuple[float, float, str]] = []
         seen: Dict[Tuple, Candidate] = {}
         fitted: Dict[Tuple, Dict[str, Any]] = {}
 
-        def run_candidate(base: str, layers: Tuple[str, ...], warm: Mapping[str, Any], starts: Sequence[Dict],
-                          from_data: bool = False, data=None, final: bool = False):
-            nonlocal compile_time
+        def run_candidate(*args, **kwargs):
+            with jax.enable_x64(dtype == "float64"):  # a thread-local setting: worker threads need it too
+                return fit_candidate(*args, **kwargs)
+
+        def fit_candidate(base: str, layers: Tuple[str, ...], warm: Mapping[str, Any], starts: Sequence[Dict],
+                          from_data: bool = False, data=None, final: bool = False, u_start=None):
             data = arrays_search if data is None else data
             m_data = int(np.prod(data["observed"].shape))
             key = (base, tuple(sorted(layers)))
@@ -438,8 +537,16 @@ def fit(
                 values0[k] = start[k]
             fr, frozen_why = _free_for(values0, base, free, tuple(freeze))
             s = structure_of(values0)
-            best = None
-            for j, extra in enumerate(starts or [{}]):
+            if starts == "film grid":
+                starts = _film_starts(_Problem(Partition((), {}), s, **data), values0, jdt)
+            starts = starts or [{}]
+            screen = len(starts) > 1 and solver == "lm"
+            label = "+".join((base,) + tuple(layers)) + (" (all samples)" if final else "")
+            cancelled = (lambda: False) if final or round_over is None else round_over.is_set
+            runs = []
+            for j, extra in enumerate(starts):
+                if j and cancelled():
+                    break
                 v = dict(values0)
                 v.update({k: x for k, x in extra.items() if k in fr})
                 # keep the free parameters' starts off their bounds; frozen values stay exactly as given
@@ -448,14 +555,34 @@ def fit(
                 part = Partition(fr, {k: x for k, x in _as_dtype_values(v, jdt).items() if k not in fr})
                 problem = _Problem(part, s, **data)
                 u0 = part.pack(v, dtype=jdt)
+                if u_start is not None and u_start.shape == u0.shape:
+                    u0 = u_start  # the search's own optimum (not clipped off the bounds again)
                 tc = time.perf_counter()
-                u, cost, ok, steps, jtj = _run(problem, u0, solver, max_steps, tol_r, tol_a)
-                cost = float(cost)
+                run = _solve_in_chunks(problem, u0, SCREEN_STEPS if screen else max_steps, solver, max_steps,
+                                       tol_r, tol_a, jdt, None if screen else label, say, cancelled=cancelled)
                 if j == 0:
-                    compile_time += max(0.0, time.perf_counter() - tc)  # first call includes compile
-                if best is None or (math.isfinite(cost) and cost < best[1]):
-                    best = (u, cost, bool(ok), int(steps), part, problem, jtj, v)
-            u, cost, ok, steps, part, problem, jtj, v_start = best
+                    compile_spans.append((tc, time.perf_counter()))  # the first call includes the compile
+                runs.append((run, part, problem, v))
+            # successive halving: the best quarter (at least two) of the screened starts run 2 x SCREEN_STEPS
+            # more steps, then the best of those goes on to convergence
+            runs.sort(key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
+            if screen and len(runs) > 2 and not cancelled():
+                kept = []
+                for run, part, problem, v in runs[:max(2, len(runs) // 4)]:
+                    if not run[2]:
+                        u, cost, ok, n, jtj, lam = run
+                        more = _solve_in_chunks(problem, u, 2 * SCREEN_STEPS, solver, max_steps, tol_r, tol_a, jdt,
+                                                None, say, lam, cancelled)
+                        run = more[:3] + (n + more[3],) + more[4:]
+                    kept.append((run, part, problem, v))
+                runs = sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
+            (u, cost, ok, steps, jtj, lam), part, problem, v_start = runs[0]
+            if screen and not ok and not cancelled():  # the best screened start goes on to convergence
+                u, cost, ok, more, jtj, lam = _solve_in_chunks(problem, u, max_steps - steps, solver, max_steps,
+                                                               tol_r, tol_a, jdt, label, say, lam, cancelled)
+                steps += more
+            if 2.0 * cost / m_data <= variance_floor and not final and round_over is not None:
+                round_over.set()  # below the floor: no other candidate of this round can beat it by the margin
             k = part.size
             # the residual variance is floored at the dtype's rounding level: below it, a better fit only
             # fits rounding noise and must not buy a layer
@@ -482,29 +609,41 @@ def fit(
             return out
 
         rough_starts = [{"specular_roughness": r} for r in ROUGHNESS_STARTS] if multistart else [{}]
+        emitting = bool(np.any(est["_emission_estimate"] > 0))  # unlit pixels that are not black
+        pool = ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 2)))
+        # layer rounds: set when a candidate reaches the floor, which ends the round's other solves (the
+        # bases always run to the end: a metal must beat the dielectric by the margin)
+        round_over: Optional[threading.Event] = None
         if structure == "auto":
-            # anisotropy is part of each base: an isotropic truth ends on its bound 0 and is dropped below
-            bases = [run_candidate(b, ("anisotropic",), start, rough_starts, from_data=True)
-                     for b in ("dielectric", "metal")]
-            best = min(bases, key=lambda c: c.bic)
-            improved = True
-            while improved:
-                improved = False
-                trials = []
-                for layer in LAYERS:
-                    if layer in best.layers:
-                        continue
-                    if layer == "emission" and not np.any(est["_emission_estimate"] > 0):
-                        continue
-                    warm = values_of((best.base, tuple(sorted(best.layers))))
-                    starts = ([{"thin_film_thickness": t} for t in FILM_STARTS]
-                              if layer == "thin_film" and multistart else [{}])
-                    trials.append(run_candidate(best.base, tuple(sorted(best.layers + (layer,))), warm, starts))
-                if trials:
-                    challenger = min(trials, key=lambda c: c.bic)
-                    if challenger.bic < best.bic - BIC_MARGIN:
-                        best = challenger
-                        improved = True
+            # anisotropy is part of each base (an isotropic truth ends on its bound 0 and is dropped
+            # below), and so is emission when unlit pixels glow
+            base_layers = ("anisotropic",) + (("emission",) if emitting else ())
+            # candidates of one round are independent: they run in threads, so that their XLA compiles
+            # (single-threaded, most of a cold fit's time) overlap
+            bases = list(pool.map(lambda b: run_candidate(b, tuple(sorted(base_layers)), start, rough_starts,
+                                                          from_data=True), ("dielectric", "metal")))
+            # metalness 0 is the specification's default: a metal must score better by the margin, and
+            # a dielectric that already fits below the floor is kept
+            below = [2.0 * b.cost / arrays_search["observed"].size <= variance_floor for b in bases]
+            best = bases[1] if bases[1].bic < bases[0].bic - BIC_MARGIN and not below[0] else bases[0]
+            # the first layer round extends both bases (a metal under a thin film or coat can look less
+            # like a bare metal than like a dielectric); later rounds extend the best structure only
+            parents = bases
+            while 2.0 * best.cost / arrays_search["observed"].size > variance_floor:
+                round_over = threading.Event()
+                jobs = []
+                for parent in parents:
+                    warm = values_of((parent.base, tuple(sorted(parent.layers))))
+                    jobs += [(parent, layer, warm) for layer in LAYERS
+                             if layer not in parent.layers and (layer != "emission" or emitting)]
+                trials = list(pool.map(
+                    lambda job: run_candidate(job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
+                                              LAYER_STARTS.get(job[1], [{}]) if multistart else [{}]), jobs))
+                challenger = min(trials, key=lambda c: c.bic) if trials else None
+                if challenger is None or challenger.bic >= best.bic - BIC_MARGIN:
+                    break
+                best = challenger
+                parents = [best]
         else:
             parts = str(structure).split("+")
             base, layers = parts[0], tuple(sorted(parts[1:]))
@@ -513,13 +652,20 @@ def fit(
                                  f"'+layer' from {', '.join(LAYERS)}")
             best = run_candidate(base, layers, start, rough_starts, from_data=True)
 
+        pool.shutdown()
         key = (best.base, tuple(sorted(best.layers)))
-        if coarse:  # refine the chosen structure on every sample, from the search's values
+        m_search = int(arrays_search["observed"].size)
+        # refine the chosen structure on every sample, from the search's values -- unless the subset
+        # fit is already below the significance floor (more samples cannot change what it found)
+        refined = coarse and 2.0 * best.cost / m_search > variance_floor
+        if refined:
             search_cost = best
-            best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays, final=True)
+            best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays, final=True,
+                                 u_start=fitted[key]["u"])
             best = dataclasses.replace(best, bic=search_cost.bic)
         f = fitted[key]
-        part, problem, u = f["part"], f["problem"], f["u"]
+        part, u = f["part"], f["u"]
+        problem = f["problem"] if not coarse or refined else _Problem(part, f["structure"], **arrays)
         values = values_of(key)
         warnings_out: List[str] = []
 
@@ -546,6 +692,18 @@ def fit(
             if c <= cost_now * (1.0 + 1e-4) + 1e-12:
                 values, cost_now = trial, min(c, cost_now)
                 at_bound.add(name)
+        # a layer that the fit does not need is left out: when its weight is 0 already, or when switching
+        # it off keeps the cost within the floor (e.g. anisotropy of a base lobe the coat's IOR hides)
+        floor_cost = 0.5 * m * variance_floor
+        for layer in best.layers:
+            w = LAYER_WEIGHT[layer]
+            if float(values[w]) == 0.0:
+                continue
+            trial = dict(values)
+            trial[w] = 0.0
+            c = cost_of(trial)
+            if c <= max(cost_now * (1.0 + 1e-4) + 1e-12, floor_cost):
+                values, cost_now = trial, c
         dropped_layers = tuple(l for l in best.layers if float(values[LAYER_WEIGHT[l]]) == 0.0)
         if dropped_layers:
             best = dataclasses.replace(best, layers=tuple(l for l in best.layers if l not in dropped_layers))
@@ -557,8 +715,10 @@ def fit(
                 values["emission_color"] = tuple(float(c) for c in col / mx)
 
         # Gauss-Newton covariance in u, mapped to parameter space
-        if f["jtj"] is not None:
-            cost_u, jtj = best.cost, f["jtj"]
+        if f["jtj"] is not None and (refined or not coarse):
+            cost_u, jtj = best.cost, np.asarray(f["jtj"], dtype=float)
+        elif f["jtj"] is not None:  # fitted on the subset only: its curvature scaled to all samples
+            cost_u, jtj = cost_of(values_of(key)), np.asarray(f["jtj"], dtype=float) * (m / m_search)
         else:
             cost_u, jtj = _curvature(problem, u)
         jtj = np.asarray(jtj, dtype=float)
@@ -628,11 +788,21 @@ def fit(
         free=part.free, frozen=f["frozen_why"], disabled=tuple(sorted(off)), undetermined=undetermined,
         std_errors=std, correlations=correlations, metrics=metrics, per_image=per_image,
         samples_used=len(samples), samples_dropped=samples.dropped.as_dict(), solver=solver,
-        iterations=best.iterations, converged=best.converged, wall_time=wall, compile_time=compile_time,
+        iterations=best.iterations, converged=best.converged, wall_time=wall, compile_time=_union(compile_spans),
         history=history, warnings=warnings_out, predicted=pred, samples=samples,
     )
     material.fit = result.fit_section()
     return result
+
+
+def _union(spans: Sequence[Tuple[float, float]]) -> float:
+    """Total length of a set of (possibly overlapping) time intervals."""
+    total, end = 0.0, -math.inf
+    for a, b in sorted(spans):
+        if b > end:
+            total += b - max(a, end)
+            end = b
+    return total
 
 
 def _metrics(samples: Samples, obs: np.ndarray, pred: np.ndarray):

@@ -112,6 +112,24 @@ def to_unconstrained(name: str, x):
     return jnp.log(jnp.maximum(x, MARGIN))
 
 
+U_LIMIT = 12.0
+"""The solver keeps each entry of ``u`` within a box (see :meth:`Partition.box`): ``|u| <= U_LIMIT``
+for ``[0, 1]`` and ``[-1, 1]`` ranges and ``u >= -U_LIMIT`` for ``[0, inf)``, i.e. within ~6e-6
+of a closed bound; ``(0, inf)`` (IORs, the Abbe number) keeps x within [1e-6, 1e3].  Further out the map's derivative would underflow in float32 and a parameter
+driven onto its bound by one long step could never come back; the last 6e-6 are closed by
+snapping."""
+
+
+def u_limits(name: str) -> Tuple[float, float]:
+    """The box of the unconstrained coordinate of parameter ``name`` (see ``U_LIMIT``)."""
+    kind = range_kind(PARAMETERS[name])
+    if kind in ("unit", "symmetric"):
+        return -U_LIMIT, U_LIMIT
+    if kind == "nonnegative":
+        return -U_LIMIT, math.inf
+    return _LOG_MARGIN, math.log(1e3)  # IORs and Abbe numbers: a solve cannot run away to 1e30
+
+
 def closed_bounds(name: str) -> Tuple[Optional[float], Optional[float]]:
     """The finite closed bounds of a parameter (None where a side is open or infinite)."""
     spec = PARAMETERS[name]
@@ -188,12 +206,22 @@ class Partition(eqx.Module):
             out.extend([n] if c == 1 else [f"{n}[{i}]" for i in range(c)])
         return tuple(out)
 
+    def box(self, dtype=None):
+        """(lower, upper) limits of the unconstrained vector, for solvers that project onto them."""
+        lo, hi = [], []
+        for n in self.free:
+            a, b = u_limits(n)
+            lo += [a] * PARAMETERS[n].channels
+            hi += [b] * PARAMETERS[n].channels
+        return jnp.asarray(lo, dtype=dtype), jnp.asarray(hi, dtype=dtype)
+
     def pack(self, values: Mapping[str, Any], dtype=None):
         """The unconstrained vector u of the free parameters' values (a 1-D jax array)."""
         parts = []
         for n in self.free:
             x = jnp.asarray(values[n], dtype=dtype).reshape(-1)
-            parts.append(to_unconstrained(n, x))
+            a, b = u_limits(n)
+            parts.append(jnp.clip(to_unconstrained(n, x), a, b))
         if not parts:
             return jnp.zeros((0,), dtype=dtype or jnp.float32)
         return jnp.concatenate(parts)

@@ -78,6 +78,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     lambda_init: float = 1e-3
     lambda_max: float = 1e10
     gtol: float = 1e-12
+    max_step: float = 2.0
     norm: Callable = optx.max_norm
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
@@ -91,7 +92,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         return _LMState(
             residual=jnp.zeros((m,), dtype), cost=jnp.asarray(jnp.inf, dtype),
             jtj=jnp.zeros((p, p), dtype), jtr=jnp.zeros((p,), dtype),
-            lam=jnp.asarray(self.lambda_init, dtype), nu=jnp.asarray(2.0, dtype),
+            lam=jnp.asarray((options or {}).get("lambda_init", self.lambda_init), dtype), nu=jnp.asarray(2.0, dtype),
             terminate=jnp.array(False), num_steps=jnp.array(0), num_accepted=jnp.array(0), aux=aux,
         )
 
@@ -101,12 +102,28 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         diag = jnp.diagonal(state.jtj)
         scale = jnp.maximum(diag, jnp.asarray(1e-12, dtype) * (1.0 + jnp.max(diag)))
         a = state.jtj + state.lam * jnp.diag(scale)
+        rhs = state.jtr
+        box = (options or {}).get("box")
+        if box is not None:
+            # active set: a coordinate on its box limit whose descent direction points outwards is held
+            # there (its row and column of the system become the identity, its step 0)
+            active = ((y <= box[0]) & (rhs > 0)) | ((y >= box[1]) & (rhs < 0))
+            a = jnp.where(active[:, None] | active[None, :], jnp.zeros_like(a), a) + jnp.diag(
+                jnp.where(active, jnp.ones_like(diag), jnp.zeros_like(diag)))
+            rhs = jnp.where(active, jnp.zeros_like(rhs), rhs)
         chol = jnp.linalg.cholesky(a)
         chol_ok = jnp.all(jnp.isfinite(chol))
         chol = jnp.where(chol_ok, chol, jnp.eye(p, dtype=dtype))
-        delta = -jax.scipy.linalg.cho_solve((chol, True), state.jtr)
+        delta = -jax.scipy.linalg.cho_solve((chol, True), rhs)
         delta = jnp.where(chol_ok, delta, jnp.zeros_like(delta))
-        y_try = y + delta
+        # no coordinate moves by more than ``max_step`` per step: early long steps would otherwise throw
+        # parameters onto their bounds (where the sigmoid's flat tail makes the Gauss-Newton step huge)
+        delta = jnp.clip(delta, -self.max_step, self.max_step)
+        if box is not None:  # projection of the rest onto the box
+            y_try = jnp.clip(y + delta, box[0], box[1])
+            delta = y_try - y
+        else:
+            y_try = y + delta
         first = ~jnp.isfinite(state.cost)
         # One forward-mode pass gives the trial residual and its Jacobian; on a rejected step the
         # Jacobian is wasted, which is rare with Nielsen's damping and keeps a single trace.
@@ -130,7 +147,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         rel_predicted = predicted <= self.rtol * state.cost
         converged = accept & ~first & rel_actual & rel_predicted
         eps = jnp.finfo(dtype).eps
-        at_floor = cost <= 0.5 * r.shape[0] * (8.0 * eps) ** 2
+        at_floor = cost <= 0.5 * r.shape[0] * (16.0 * eps) ** 2
         stalled = lam > self.lambda_max
         flat_gradient = self.norm(jtr) <= self.gtol * (1.0 + cost)
         state = _LMState(
@@ -141,7 +158,11 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         return y_new, state, aux
 
     def terminate(self, fn, y, args, options, state: _LMState, tags):
-        return state.terminate, optx.RESULTS.successful
+        # ``options["step_budget"]`` (an integer array, so a traced value: changing it does not
+        # recompile) stops the solve early, e.g. for the short runs that screen multi-starts.
+        budget = (options or {}).get("step_budget")
+        done = state.terminate if budget is None else state.terminate | (state.num_steps >= budget)
+        return done, optx.RESULTS.successful
 
     def postprocess(self, fn, y, aux, args, options, state: _LMState, tags, result):
         return y, aux, {"num_accepted": state.num_accepted, "cost": state.cost, "lambda": state.lam,
@@ -165,11 +186,14 @@ def make_solver(name: str = "lm", rtol: float = 1e-6, atol: float = 1e-8):
 
 
 def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, rtol: float = 1e-6,
-          atol: float = 1e-8):
+          atol: float = 1e-8, step_budget=None, lambda_init=None, box=None):
     """Minimise ½‖residual_fn(y, args)‖² from y0 with the named solver; returns the optimistix Solution.
 
     ``residual_fn(y, args) -> r`` (any shape).  Does not raise when the solver fails; inspect
-    ``solution.result`` (``optimistix.RESULTS.successful`` or not).
+    ``solution.result`` (``optimistix.RESULTS.successful`` or not).  ``lm`` only, both may be traced
+    values (changing them does not recompile): ``step_budget`` ends the solve after that many steps,
+    below ``max_steps``; ``lambda_init`` replaces the solver's initial damping; ``box = (lo, hi)``
+    keeps every iterate within those limits (projected steps).
     """
     opt = make_solver(solver, rtol=rtol, atol=atol)
     if isinstance(opt, optx.AbstractMinimiser):
@@ -178,4 +202,9 @@ def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, 
             return 0.5 * jnp.sum(r * r)
 
         return optx.minimise(objective, opt, y0, args, max_steps=max_steps, throw=False)
-    return optx.least_squares(residual_fn, opt, y0, args, max_steps=max_steps, throw=False)
+    options = None
+    if solver == "lm":
+        options = {k: v for k, v in (("step_budget", step_budget), ("lambda_init", lambda_init), ("box", box))
+                   if v is not None}
+    return optx.least_squares(residual_fn, opt, y0, args, options, max_steps=max_steps, throw=False)
+

@@ -111,3 +111,41 @@ def test_truth_on_a_closed_bound_is_recovered():
     for k, v in truth.items():
         assert abs(float(out[k]) - v) <= 1e-3, (k, float(out[k]))
         assert near_bound(k, float(out[k])) == v
+
+
+def test_box_keeps_the_map_alive_and_the_solver_inside_it():
+    from openpbr_fit._reparam import U_LIMIT
+    from openpbr_fit._solvers import solve
+
+    part = Partition.create({"coat_weight": 0.5, "base_color": (0.5, 0.5, 0.5), "emission_luminance": 1.0,
+                             "thin_film_weight": 0.5},
+                            free=["base_color", "coat_weight", "emission_luminance", "thin_film_ior"])
+    lo, hi = part.box(jnp.float32)
+    labels = part.labels()
+    assert lo.shape == hi.shape == (len(labels),)
+    i = labels.index("coat_weight")
+    assert float(lo[i]) == -U_LIMIT and float(hi[i]) == U_LIMIT
+    j = labels.index("emission_luminance")  # [0, inf): only the lower side is boxed
+    assert float(lo[j]) == -U_LIMIT and not np.isfinite(float(hi[j]))
+    # inside the box the float32 derivative of the map is still far from underflow
+    g = jax.grad(lambda u: to_constrained("coat_weight", u))(jnp.float32(U_LIMIT))
+    assert 1e-7 < float(g) < 1e-4
+    # a value on its bound packs onto the box edge, not beyond it
+    u = part.pack({**part.frozen, "coat_weight": 1.0, "base_color": (0.0, 1.0, 0.5), "emission_luminance": 0.0,
+                   "thin_film_ior": 1.5}, dtype=jnp.float32)
+    assert bool(jnp.all((u >= lo) & (u <= hi)))
+
+    # the LM solver with the box: a truth beyond the box ends on the box edge, never outside it
+    target = jnp.asarray([1.0, 0.25])
+
+    def residual(y, _):
+        return jnp.stack([jax.nn.sigmoid(y[0]), jax.nn.sigmoid(y[1])]) - target
+
+    box = (jnp.full(2, -U_LIMIT), jnp.full(2, U_LIMIT))
+    sol = solve(residual, jnp.zeros(2), solver="lm", max_steps=100, rtol=1e-8, atol=1e-10, box=box)
+    assert float(sol.value[0]) == U_LIMIT
+    assert abs(float(jax.nn.sigmoid(sol.value[1])) - 0.25) < 1e-5
+    # a step budget ends the solve early (a traced value: the same compiled solve serves any budget)
+    short = solve(residual, jnp.zeros(2), solver="lm", max_steps=100, rtol=1e-8, atol=1e-10, box=box,
+                  step_budget=jnp.asarray(2))
+    assert int(short.stats["num_steps"]) == 2 and float(short.value[0]) < U_LIMIT

@@ -1,0 +1,40 @@
+"""The automatic structure search on the captures shipped in data_synthetic/.
+
+Each capture is fitted with the library's defaults (``structure="auto"``); the chosen structure
+must be the one its ``ground_truth.json`` was rendered with, and the fitted images must reproduce
+the capture (to 1e-4 relative RMSE noise-free; to about the noise level otherwise).  The search
+runs on a fixed 6000-sample subset, so captures share the compiled solves of common structures.
+"""
+
+import json
+from pathlib import Path
+
+import pytest
+
+import openpbr_fit as opf
+
+DATA = Path(__file__).resolve().parents[1] / "data_synthetic"
+LAYER_OF = {"coat_weight": "coat", "fuzz_weight": "fuzz", "thin_film_weight": "thin_film",
+            "emission_luminance": "emission", "specular_roughness_anisotropy": "anisotropic"}
+NOISY = {"noisy": 0.0105, "srgb_png": 0.02}  # 1 % noise; 8-bit sRGB quantisation
+NAMES = sorted(p.name for p in DATA.iterdir() if (p / "ground_truth.json").exists())
+
+
+def true_structure(parameters: dict) -> str:
+    base = "metal" if parameters.get("base_metalness", 0.0) == 1.0 else "dielectric"
+    return "+".join([base] + sorted(layer for k, layer in LAYER_OF.items() if parameters.get(k, 0.0) > 0))
+
+
+def test_every_shipped_capture_is_covered():
+    assert len(NAMES) >= 10
+    kinds = {true_structure(json.loads((DATA / n / "ground_truth.json").read_text())["parameters"]) for n in NAMES}
+    assert {"dielectric", "metal", "dielectric+coat", "dielectric+fuzz", "metal+thin_film"} <= kinds
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_search_picks_the_true_structure(name):
+    truth = json.loads((DATA / name / "ground_truth.json").read_text())["parameters"]
+    r = opf.fit(DATA / name)
+    labels = [c.label for c in r.candidates]
+    assert r.candidate.label == true_structure(truth), labels
+    assert r.metrics["relative_rmse"] <= NOISY.get(name, 1e-4)
