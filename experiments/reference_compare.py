@@ -53,7 +53,15 @@ DESIGN_NOTES = [
     "**Dispersion** changes only the refraction of the translucent base; Adobe also makes the Fresnel of the "
     "opaque base per-channel (ex_ materials that set a dispersion scale).",
     "**Minimum roughness**: none beyond a 1e-6 alpha floor; Adobe clamps roughness to 1e-3.",
-    "**Metal multiple scattering** and other lobe-level details are the lobe modules' (see their docstrings).",
+    "**Metal multiple scattering** uses the same Kulla–Conty form on both sides, but our GGX albedo table is "
+    "integrated by quadrature (converged to ~1e-4; `python -m openpbr_fit._lobes.tables ggx`): at roughness 0.2 "
+    "Adobe's tabulated 1 - E at normal incidence is about half of the integral (its sampled table misses GGX's "
+    "rare grazing tail), which is most of the iso metal r0.2 and thin-film-metal p95. Adobe also switches the "
+    "compensation off below roughness 0.04.",
+    "**Thin film over a dielectric** lowers the diffuse base by the ratio of the film's to the plain "
+    "Fresnel albedo, so that a film that raises the reflectance cannot create energy (the spec: the film "
+    "\"should not violate energy conservation\"); Adobe's diffuse lobe does not see the film (without the ratio "
+    "the iso thin-film-dielectric errors fall from 2–6 % median to 0.05 %).",
 ]
 
 
