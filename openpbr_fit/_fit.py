@@ -147,6 +147,16 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     return sol.value, 0.5 * jnp.sum(r * r), ok, sol.stats["num_steps"], None, damping
 
 
+def _layer_starts(layer: str):
+    """The starts of a candidate that adds ``layer``: warm from its parent, and for coat and fuzz
+    also fresh from the data (a parent fitted without the layer can sit in a valley that the layer's
+    fit then only crawls out of)."""
+    starts = LAYER_STARTS.get(layer, [{}])
+    if isinstance(starts, str):
+        return starts
+    return list(starts) + ([dict(x, _fresh=True) for x in starts] if layer in ("coat", "fuzz") else [])
+
+
 FILM_GRID_IOR = (1.3, 1.6, 2.0, 2.5)
 FILM_GRID_THICKNESS = tuple(float(t) for t in np.linspace(0.05, 1.0, 48))
 """(µm) from above the 30 nm where the film fades out: a vanishing film would merely win the grid
@@ -548,6 +558,9 @@ def fit(
                 if j and cancelled():
                     break
                 v = dict(values0)
+                if extra.get("_fresh"):  # not warm-started: from the data, like a base
+                    v = _layer_values(base, layers, start, est, from_data=colours_from_data)
+                    v.update({k: start[k] for k in freeze})
                 v.update({k: x for k, x in extra.items() if k in fr})
                 # keep the free parameters' starts off their bounds; frozen values stay exactly as given
                 v = {k: (x if k not in fr else tuple(_clip_start(k, x)) if PARAMETERS[k].type == "color3"
@@ -638,7 +651,7 @@ def fit(
                              if layer not in parent.layers and (layer != "emission" or emitting)]
                 trials = list(pool.map(
                     lambda job: run_candidate(job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
-                                              LAYER_STARTS.get(job[1], [{}]) if multistart else [{}]), jobs))
+                                              _layer_starts(job[1]) if multistart else [{}]), jobs))
                 challenger = min(trials, key=lambda c: c.bic) if trials else None
                 if challenger is None or challenger.bic >= best.bic - BIC_MARGIN:
                     break
