@@ -107,7 +107,10 @@ def test_structure_search_picks_dielectric_for_plastic(plastic, plastic_fit):
     r = opf.fit(plastic)
     assert r.candidate.label == "dielectric"
     labels = [c.label for c in r.candidates]
-    assert any(l.startswith("metal") for l in labels) and len(labels) >= 3  # alternatives fitted and scored
+    assert any(l.startswith("metal") for l in labels)  # the alternative base was fitted and scored
+    # the dielectric base reproduces the noise-free capture below the significance floor, so the search
+    # stops there: no layer candidate was tried
+    assert sorted(labels) == ["dielectric+anisotropic", "metal+anisotropic"]
     best = min(r.candidates, key=lambda c: c.bic)
     assert best.base == "dielectric"
     # anisotropy was free in the base and ended on its bound 0, so the structure drops it
