@@ -78,7 +78,7 @@ UNOBSERVABLE_PREFIXES = ("transmission_", "subsurface_")
 """Reflection-only data say nothing about the interior: these are never fitted unless asked."""
 
 BIC_MARGIN = 10.0
-SIGNIFICANCE = 5e-4
+SIGNIFICANCE = 1e-3
 """Relative RMSE below which a better fit is not evidence for more structure: the BIC's residual
 variance is floored at ``SIGNIFICANCE²`` (and at the dtype's rounding level), so differences between
 renderers or tabulated lobes of this size never buy a layer, and the layer search stops as soon as
@@ -90,6 +90,10 @@ SCREEN_STEPS = 8
 """Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
 twice as many more, and only the lowest-cost one goes on to convergence (successive halving)."""
 ROUGHNESS_STARTS = (0.02, 0.1, 0.25, 0.5, 0.8)
+ANISOTROPY_STARTS = (0.3,)
+"""Anisotropy starts tried at every roughness start when anisotropy is free (the bases).  A second
+start at 0.85 did not help the brushed aluminium reference capture (its misfit is a difference
+between renderers in the dim tails of the highlight) and made the fuzzy capture's base worse."""
 LAYER_STARTS = {
     "coat": [{"coat_roughness": r} for r in (0.03, 0.2, 0.5)],
     "fuzz": [{"fuzz_roughness": r} for r in (0.3, 0.7)],
@@ -315,7 +319,7 @@ class FitResult:
             "criterion": f"BIC = m log(max(2 cost / m, max(16 eps, {SIGNIFICANCE})^2)) + k log m, layer kept "
                          f"when BIC falls by > {BIC_MARGIN}; search on <= {SEARCH_SAMPLES} samples (multi-starts "
                          f"screened for {SCREEN_STEPS} steps), refined on all unless the search's fit is already "
-                         f"below the floor",
+                         f"at the dtype's rounding level",
             "residual": "relative: (pred - obs) / (|obs| + 0.01 mean|obs_c| + 1e-6)",
             "warnings": list(self.warnings),
         }
@@ -549,7 +553,12 @@ def fit(
             s = structure_of(values0)
             if starts == "film grid":
                 starts = _film_starts(_Problem(Partition((), {}), s, **data), values0, jdt)
-            starts = starts or [{}]
+            # the overrides that apply to this candidate's free parameters, each once
+            unique: Dict[Tuple, Dict] = {}
+            for extra in starts or [{}]:
+                eff = {k: x for k, x in extra.items() if k in fr or k == "_fresh"}
+                unique.setdefault(tuple(sorted(eff.items())), eff)
+            starts = list(unique.values())
             screen = len(starts) > 1 and solver == "lm"
             label = "+".join((base,) + tuple(layers)) + (" (all samples)" if final else "")
             cancelled = (lambda: False) if final or round_over is None else round_over.is_set
@@ -621,7 +630,8 @@ def fit(
             out.update({k: x for k, x in f["start"].items() if k not in f["part"].free})
             return out
 
-        rough_starts = [{"specular_roughness": r} for r in ROUGHNESS_STARTS] if multistart else [{}]
+        rough_starts = ([{"specular_roughness": r, "specular_roughness_anisotropy": a} for r in ROUGHNESS_STARTS
+                         for a in ANISOTROPY_STARTS] if multistart else [{}])
         emitting = bool(np.any(est["_emission_estimate"] > 0))  # unlit pixels that are not black
         pool = ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 2)))
         # layer rounds: set when a candidate reaches the floor, which ends the round's other solves (the
@@ -669,8 +679,8 @@ def fit(
         key = (best.base, tuple(sorted(best.layers)))
         m_search = int(arrays_search["observed"].size)
         # refine the chosen structure on every sample, from the search's values -- unless the subset
-        # fit is already below the significance floor (more samples cannot change what it found)
-        refined = coarse and 2.0 * best.cost / m_search > variance_floor
+        # fit is already at the dtype's rounding level (more samples cannot change what it found)
+        refined = coarse and 2.0 * best.cost / m_search > (16.0 * float(jnp.finfo(jdt).eps)) ** 2
         if refined:
             search_cost = best
             best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays, final=True,

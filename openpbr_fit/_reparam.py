@@ -115,7 +115,8 @@ def to_unconstrained(name: str, x):
 U_LIMIT = 12.0
 """The solver keeps each entry of ``u`` within a box (see :meth:`Partition.box`): ``|u| <= U_LIMIT``
 for ``[0, 1]`` and ``[-1, 1]`` ranges and ``u >= -U_LIMIT`` for ``[0, inf)``, i.e. within ~6e-6
-of a closed bound; ``(0, inf)`` (IORs, the Abbe number) keeps x within [1e-6, 1e3].  Further out the map's derivative would underflow in float32 and a parameter
+of a closed bound; ``(0, inf)`` (IORs, the Abbe number) keeps x within [1e-6, 2 x the top of its
+soft range] (IOR 6), and IORs (soft range from 1) at 1 or above.  Further out the map's derivative would underflow in float32 and a parameter
 driven onto its bound by one long step could never come back; the last 6e-6 are closed by
 snapping."""
 
@@ -127,7 +128,13 @@ def u_limits(name: str) -> Tuple[float, float]:
         return -U_LIMIT, U_LIMIT
     if kind == "nonnegative":
         return -U_LIMIT, math.inf
-    return _LOG_MARGIN, math.log(1e3)  # IORs and Abbe numbers: a solve cannot run away to 1e30
+    # IORs, the Abbe number: at most twice the top of the soft range (IOR 6), so that a solve cannot
+    # run off to a dielectric of IOR 1e3 that mimics a conductor
+    # IORs (soft range from 1) stay >= 1: in reflection an IOR below 1 mirrors one above it
+    spec = PARAMETERS[name]
+    if not spec.norm:
+        return _LOG_MARGIN, 80.0
+    return (0.0 if spec.norm[0] == 1.0 else _LOG_MARGIN), math.log(2.0 * spec.norm[1])
 
 
 def closed_bounds(name: str) -> Tuple[Optional[float], Optional[float]]:
