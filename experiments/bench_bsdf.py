@@ -1,6 +1,6 @@
 """BSDF evaluation and Jacobian throughput, and jit compile time, per material structure.
 
-    python experiments/bench_bsdf.py [--n 100000] [--quick] [--out DIR]
+    python experiments/bench_bsdf.py [--n 100000] [--quick] [--out DIR] [--only STRUCTURE ...] [--dtype DTYPE]
 
 For each structure (diffuse-only, plastic, metal, coated, fuzzy, thin-film, full opaque) and dtype
 (float32, float64): samples/s of evaluate_bsdf (jit, N direction pairs), samples/s of the dense
@@ -89,10 +89,19 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--quick", action="store_true", help="10^4 samples, float32 only, three structures")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--only", action="append", choices=list(MATERIALS), metavar="STRUCTURE",
+                    help="benchmark only this structure (repeatable); implies no README update")
+    ap.add_argument("--dtype", action="append", choices=["float32", "float64"],
+                    help="only this dtype (repeatable); implies no README update")
     args = ap.parse_args(argv)
     n = 10_000 if args.quick else args.n
     names = ["diffuse-only", "plastic", "metal"] if args.quick else list(MATERIALS)
     dtypes = ["float32"] if args.quick else ["float32", "float64"]
+    partial = bool(args.only or args.dtype)
+    if args.only:
+        names = [m for m in MATERIALS if m in args.only]
+    if args.dtype:
+        dtypes = [d for d in ("float32", "float64") if d in args.dtype]
     rows = []
     for dtype in dtypes:
         for name in names:
@@ -111,8 +120,9 @@ def main(argv=None):
     text = "\n".join(lines)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / ("bench_bsdf_quick.md" if args.quick else "bench_bsdf.md")).write_text(text + "\n")
-    if not args.quick:
+    stem = "bench_bsdf_quick" if args.quick else ("bench_bsdf_partial" if partial else "bench_bsdf")
+    (out / (stem + ".md")).write_text(text + "\n")
+    if not (args.quick or partial):
         replace_section("bsdf-throughput", text)
     return 0
 

@@ -53,7 +53,7 @@ import numpy as np
 
 from ._disable import disabled
 from ._parameters import PARAMETERS, defaults
-from ._lobes._safe import lerp
+from ._lobes._safe import jvp_by_partials, lerp, materialise, materialise_primal
 from ._lobes import coat as _coat
 from ._lobes.albedo import (
     dielectric_albedo,
@@ -240,8 +240,13 @@ class _Base:
     """Quantities shared by the lobes of one evaluation (a plain namespace, not part of the API)."""
 
 
-def _prepare(p, s: Structure, mu_o):
-    """Coat-dependent IOR ratio, roughness, alphas and Fresnel inputs of the base."""
+def _prepare(p, s: Structure):
+    """Per-material constants of one evaluation: coat-dependent IOR ratio, roughness, alphas, Fresnel inputs.
+
+    Everything here is independent of the directions.  It is computed once and materialised (see
+    ``_safe.materialise``) so that, in a forward-mode Jacobian, the tangents of these constants are computed
+    once per column instead of being fused into (and recomputed in) every per-sample operation.
+    """
     b = _Base()
     cw = p["coat_weight"] if s.coat else None
     b.cw = cw
@@ -260,6 +265,22 @@ def _prepare(p, s: Structure, mu_o):
     b.alpha_t, b.alpha_b = alpha_from_roughness(b.r, aniso)
     b.alpha = isotropic_alpha(b.alpha_t, b.alpha_b)
     b.f0_metal = p["base_weight"][..., None] * p["base_color"]
+    # Medium above the base (and its film): the coat where present.
+    b.n_out = lerp(1.0, p["coat_ior"], cw) if s.coat else jnp.ones_like(p["specular_ior"])
+    if s.metal:
+        # Multiple-scattering compensation uses the average Fresnel of the (film-free) F82 lobe.
+        b.f_avg = metal_average_fresnel(b.f0_metal, p["specular_color"])
+    if s.dielectric and s.specular:
+        b.e_avg = dielectric_average_albedo(b.alpha, b.eta)
+        if s.thin_film:
+            b.n_b_abs = b.eta * b.n_out
+    if s.coat:
+        ca = p["coat_roughness_anisotropy"] if s.coat_anisotropic else 0.0
+        b.coat_alpha_t, b.coat_alpha_b = alpha_from_roughness(p["coat_roughness"], ca)
+        b.coat_alpha = isotropic_alpha(b.coat_alpha_t, b.coat_alpha_b)
+        b.base_roughness = _base_roughness_estimate(p, b)
+        b.base_albedo = _base_normal_albedo(p, s, b)
+    b.__dict__.update(materialise({k: v for k, v in b.__dict__.items() if v is not None and not isinstance(v, float)}))
     return b
 
 
@@ -267,9 +288,7 @@ def _specular_albedos(b, mu_o, mu_i):
     """E_s(mu_o), E_s(|mu_i|) and <E_s> of the untinted dielectric specular lobe."""
     mu_o, mu_i = jnp.broadcast_arrays(mu_o, jnp.abs(mu_i))
     e = dielectric_albedo(jnp.stack([mu_o, mu_i]), b.alpha, b.eta)  # one table lookup for both cosines
-    e_o, e_i = e[0], e[1]
-    e_avg = dielectric_average_albedo(b.alpha, b.eta)
-    return e_o, e_i, e_avg
+    return e[0], e[1], b.e_avg
 
 
 def _diffuse_weight(e_o, e_i, e_avg):
@@ -288,45 +307,53 @@ def _base_substrate(p, s: Structure, b, wo, wi):
     if need_refl:
         spec_val, cos_d = ggx_reflection(wo, wi, b.alpha_t, b.alpha_b)
     film_w = p["thin_film_weight"][..., None] if s.thin_film else None
-    n_out = lerp(1.0, p["coat_ior"], b.cw) if s.coat else jnp.ones_like(p["specular_ior"])
+    n_out = b.n_out
 
     if s.metal:
         f_metal = metal_fresnel(cos_d, b.f0_metal, p["specular_color"], p["specular_weight"])
         if s.thin_film:
-            film = thin_film_conductor(cos_d, p["thin_film_ior"], p["thin_film_thickness"], b.f0_metal,
+            film = _film_conductor(cos_d, p["thin_film_ior"], p["thin_film_thickness"], b.f0_metal,
                                        p["specular_color"], n_out)
             f_metal = lerp(f_metal, p["specular_weight"][..., None] * film, film_w)
+        f_metal = materialise_primal(f_metal)
         metal = f_metal * spec_val[..., None]
         # Multiple-scattering compensation with the average Fresnel of the (film-free) F82 lobe.
-        f_avg = metal_average_fresnel(b.f0_metal, p["specular_color"])
-        metal = metal + p["specular_weight"][..., None] * ggx_ms_compensation(wo, wi, b.alpha, f_avg)
+        metal = metal + p["specular_weight"][..., None] * ggx_ms_compensation(wo, wi, b.alpha, b.f_avg)
+        metal = materialise_primal(metal)
         total = total + M[..., None] * metal if s.dielectric else metal
 
     if s.dielectric:
         diel = jnp.zeros_like(total)
         T = p["transmission_weight"] if s.transmission else None
         if s.specular:
-            F = fresnel_dielectric(cos_d, b.eta)[..., None]
+            if s.thin_film:
+                # One Fresnel and one film evaluation for the three cosines: the microfacet angle of the
+                # specular lobe, and the view / light angles of the film ratio below.
+                cd, mo, mi = jnp.broadcast_arrays(cos_d, mu_o, jnp.abs(mu_i))
+                cos3 = jnp.stack([cd, mo, mi])
+                F3 = fresnel_dielectric(cos3, b.eta)
+                film3 = _film_dielectric(cos3, p["thin_film_ior"], p["thin_film_thickness"], b.n_b_abs, n_out)
+                F = F3[0][..., None]
+            else:
+                F = fresnel_dielectric(cos_d, b.eta)[..., None]
             if s.transmission and s.thin_walled:
                 # The translucent part is a thin sheet: its reflection includes the back face and all the
                 # internal bounces, 2R / (1 + R).
                 F = lerp(F, _tr.thin_walled_fresnel(cos_d, b.eta)[..., None], T[..., None])
             if s.thin_film:
-                n_b_abs = b.eta * n_out
-                film = thin_film_dielectric(cos_d, p["thin_film_ior"], p["thin_film_thickness"], n_b_abs, n_out)
-                F = lerp(F, film, film_w)
+                F = lerp(F, film3[0], film_w)
+            F = materialise_primal(F)
             diel = diel + p["specular_color"] * F * spec_val[..., None]
             e_o, e_i, e_avg = _specular_albedos(b, mu_o, mu_i)
             if s.thin_film:
                 # The film changes the specular albedo; scale it by the ratio of film to plain Fresnel at
                 # the view / light angle so that the diffuse keeps the energy balance (approximation).
-                mo, mi = jnp.broadcast_arrays(mu_o, jnp.abs(mu_i))
-                ratio = _film_ratio(p, b, jnp.stack([mo, mi]), n_out)  # one film evaluation for both cosines
+                ratio = _film_ratio(p, F3[1:], film3[1:])
                 e_o = e_o[..., None] * ratio[0]
                 e_i = e_i[..., None] * ratio[1]
                 e_o, e_i = jnp.clip(e_o, 0.0, 1.0), jnp.clip(e_i, 0.0, 1.0)
                 e_avg = e_avg[..., None]
-            n_w = _diffuse_weight(e_o, e_i, e_avg)
+            n_w = materialise_primal(_diffuse_weight(e_o, e_i, e_avg))
             if not s.thin_film:
                 n_w = n_w[..., None]
         else:
@@ -350,7 +377,7 @@ def _base_substrate(p, s: Structure, b, wo, wi):
             opaque = opaque + S * sss
         if s.diffuse or s.subsurface:
             if n_w is not None:
-                opaque = opaque * n_w
+                opaque = materialise_primal(opaque) * n_w
             diel = diel + (opaque * (1.0 - T)[..., None] if s.transmission else opaque)
         if s.transmission:
             diel = diel + T[..., None] * _transmission(p, s, b, wo, wi)
@@ -361,14 +388,17 @@ def _base_substrate(p, s: Structure, b, wo, wi):
                 tint = p["transmission_color"] if s.transmission_tint else 1.0
                 ms_tint = jnp.where((wi[..., 2] > 0.0)[..., None], p["specular_color"], tint)
                 diel = diel + T[..., None] * ms_tint * ms
+        diel = materialise_primal(diel)
         total = total + (1.0 - M)[..., None] * diel if s.metal else total + diel
     return total
 
 
-def _film_ratio(p, b, mu, n_out):
-    """R_film(mu) / F(mu): how the film rescales the dielectric reflectance at cosine mu (RGB)."""
-    plain = fresnel_dielectric(mu, b.eta)[..., None]
-    film = thin_film_dielectric(mu, p["thin_film_ior"], p["thin_film_thickness"], b.eta * n_out, n_out)
+def _film_ratio(p, plain, film):
+    """R_film(mu) / F(mu): how the film rescales the dielectric reflectance at cosine mu (RGB).
+
+    plain: F(mu) (...), film: the film reflectance at mu (..., 3), both from the stacked evaluation.
+    """
+    plain = plain[..., None]
     film = lerp(plain, film, p["thin_film_weight"][..., None])
     return film / jnp.maximum(plain, 1e-6)
 
@@ -419,16 +449,15 @@ def _coat_terms(p, s: Structure, b, wo, wi):
     mu_i = wi[..., 2]
     n_c = p["coat_ior"]
     C = p["coat_weight"]
-    ca = p["coat_roughness_anisotropy"] if s.coat_anisotropic else 0.0
-    at, ab = alpha_from_roughness(p["coat_roughness"], ca)
-    val, cos_d = ggx_reflection(wo, wi, at, ab)
+    val, cos_d = ggx_reflection(wo, wi, b.coat_alpha_t, b.coat_alpha_b)
     f_coat = val * fresnel_dielectric(cos_d, n_c)
-    e_coat = dielectric_albedo(mu_o, isotropic_alpha(at, ab), n_c)
+    e_coat = dielectric_albedo(mu_o, b.coat_alpha, n_c)
     t_coat = _coat.coat_transmittance(jnp.abs(mu_i), mu_o, p["coat_color"], n_c)
     scale = lerp(1.0, t_coat * (1.0 - e_coat)[..., None], C[..., None])
-    k = _coat.internal_reflection_coefficient(mu_o, n_c, _base_roughness_estimate(p, b))
-    delta = _coat.darkening_factor(_base_normal_albedo(p, s, b), k)
-    scale = scale * _coat.modulated_darkening(delta, C, p["coat_darkening"])
+    k = _coat.internal_reflection_coefficient(mu_o, n_c, b.base_roughness)
+    delta = _coat.darkening_factor(b.base_albedo, k)
+    scale, delta = materialise_primal((scale, delta))
+    scale = materialise_primal(scale * _coat.modulated_darkening(delta, C, p["coat_darkening"]))
     return f_coat, scale
 
 
@@ -447,25 +476,43 @@ def evaluate_bsdf(parameters: Optional[Mapping[str, Any]], wo, wi, structure: Op
     wo = wo.astype(dtype)
     wi = wi.astype(dtype)
     p = resolve_parameters(parameters, dtype)
+    return _evaluate(s, p, wo, wi)
+
+
+def _evaluate(s: Structure, p: dict, wo, wi):
+    """evaluate_bsdf on resolved parameters (dtype-converted arrays, see :func:`resolve_parameters`)."""
     if s.thin_walled:
         below = wo[..., 2:3] < 0.0
         wo = jnp.where(below, _flip_z(wo), wo)
         wi = jnp.where(below, _flip_z(wi), wi)
     mu_o = jnp.clip(wo[..., 2], 0.0, 1.0)
-    b = _prepare(p, s, mu_o)
+    p = materialise(p)
+    b = _prepare(p, s)
     value = _base_substrate(p, s, b, wo, wi)
     if s.coat:
         f_coat, scale = _coat_terms(p, s, b, wo, wi)
-        value = p["coat_weight"][..., None] * f_coat[..., None] + scale * value
+        value = p["coat_weight"][..., None] * f_coat[..., None] + scale * materialise_primal(value)
     if s.fuzz:
         F = p["fuzz_weight"]
         r_f = p["fuzz_roughness"]
-        f_fuzz = fuzz_reflection(wo, wi, r_f)
-        e_fuzz = fuzz_albedo(mu_o, r_f)
+        f_fuzz = _fuzz_reflection(wo, wi, r_f)
+        e_fuzz = _fuzz_albedo(mu_o, r_f)
         value = (F[..., None] * p["fuzz_color"]) * f_fuzz[..., None] + (1.0 - F * e_fuzz)[..., None] * value
     if s.opacity:
         value = p["geometry_opacity"][..., None] * value
     return value
+
+
+# Lobes of modules this file does not own, with forward-mode derivatives from per-input partials (see
+# _lobes._safe.jvp_by_partials): element-wise in their parameter arguments.
+_film_conductor = jvp_by_partials("sssccs", "c")(
+    lambda cos_i, film_ior, thickness, f0, f82, n_out: thin_film_conductor(cos_i, film_ior, thickness, f0, f82,
+                                                                           n_out))
+_film_dielectric = jvp_by_partials("sssss", "c")(
+    lambda cos_i, film_ior, thickness, base_ior, n_out: thin_film_dielectric(cos_i, film_ior, thickness,
+                                                                             base_ior, n_out))
+_fuzz_reflection = jvp_by_partials("nns")(lambda wo, wi, r: fuzz_reflection(wo, wi, r))
+_fuzz_albedo = jvp_by_partials("ss")(lambda mu, r: fuzz_albedo(mu, r))
 
 
 def evaluate_emission(parameters: Optional[Mapping[str, Any]], wo, structure: Optional[Structure] = None):
@@ -488,7 +535,7 @@ def evaluate_emission(parameters: Optional[Mapping[str, Any]], wo, structure: Op
         t1 = _coat.coat_transmittance_one_way(mu_o, p["coat_color"], p["coat_ior"])
         le = le * lerp(1.0, t1, p["coat_weight"][..., None])
     if s.fuzz:
-        le = le * (1.0 - p["fuzz_weight"] * fuzz_albedo(mu_o, p["fuzz_roughness"]))[..., None]
+        le = le * (1.0 - p["fuzz_weight"] * _fuzz_albedo(mu_o, p["fuzz_roughness"]))[..., None]
     if s.opacity:
         le = le * p["geometry_opacity"][..., None]
     if not s.thin_walled:

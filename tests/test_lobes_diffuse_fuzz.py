@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 
 from openpbr_fit._lobes.diffuse import eon_albedo, eon_diffuse
-from openpbr_fit._lobes.fuzz import fuzz_albedo, fuzz_ltc_pdf, fuzz_reflection
+from openpbr_fit._lobes import fuzz_table
+from openpbr_fit._lobes.fuzz import fuzz_albedo, fuzz_ltc_coefficients, fuzz_ltc_pdf, fuzz_reflection
 
 DATA = pathlib.Path(__file__).parent / "data" / "reference_iso_diffuse_fuzz.npz"
 
@@ -231,8 +232,9 @@ def test_values_and_derivatives_finite_at_edges(x64):
             assert v.dtype == dtype and fz.dtype == dtype
             for key, tree in out.items():
                 assert _finite_tree(tree), f"non-finite {key} at roughness {r}, x64={x64}"
-            # wi = wo = n: positive diffuse and fuzz values at normal incidence
-            assert float(v[0, 0]) > 0.0 and float(fz[0]) > 0.0
+            # wi = wo = n: positive diffuse and fuzz values at normal incidence (at fuzz roughness 0 the fibres are
+            # vertical needles and the layer reflects nothing measurable straight back: E_fuzz(1, 0) = 0)
+            assert float(v[0, 0]) > 0.0 and (float(fz[0]) > 0.0 if r > 0.0 else float(fz[0]) >= 0.0)
 
 
 @jax.jit
@@ -290,16 +292,16 @@ def test_eon_matches_reference(ref, material):
     assert err.max() <= 0.01
 
 
-# Measured with the MaterialX analytic fits (whole set / views with mu_o > 0.2):
-#   r=0.2: median 0.25 %, p95 46 % (grazing views)  /  median 0.06 %, p95 4.2 %
-#   r=0.5: median 1.7 %,  p95 17 %                   /  median 0.8 %,  p95 5.8 %
-#   r=0.9: median 0.5 %,  p95 4.3 %                  /  median 0.4 %,  p95 2.3 %
-# The reference interpolates the authors' 32x32 "Volume" LTC table, which we may not copy; the
-# analytic fits deviate from it most at grazing views and low roughness.
+# Measured (float64 evaluation in experiments/reference_compare.py) with our own LTC table data/fuzz_ltc.npz
+# (python -m openpbr_fit._lobes.fuzz_table):         median / p95 (all pairs)
+#   r=0.2: 0.07 % / 0.97 %     r=0.5: 0.35 % / 2.0 %     r=0.9: 0.88 % / 3.5 %
+# (with the earlier MaterialX closed-form fits: 0.25 % / 46 %, 1.7 % / 17 %, 0.5 % / 4.3 %).
+# The reference interpolates the authors' 32x32 "Volume" table; ours is an independent simulation + fit of the same
+# volumetric model, so the residual is Monte Carlo / fitting noise of both tables.  Bounds: the project's iso_ targets.
 _FUZZ_BOUNDS = {  # material: (median all, p95 all, median mu_o>0.2, p95 mu_o>0.2)
-    "iso_fuzz_r0.2": (0.01, 0.55, 0.005, 0.06),
-    "iso_fuzz_r0.5": (0.03, 0.22, 0.015, 0.08),
-    "iso_fuzz_r0.9": (0.01, 0.06, 0.01, 0.04),
+    "iso_fuzz_r0.2": (0.01, 0.05, 0.01, 0.05),
+    "iso_fuzz_r0.5": (0.01, 0.05, 0.01, 0.05),
+    "iso_fuzz_r0.9": (0.01, 0.05, 0.01, 0.05),
 }
 
 
@@ -334,5 +336,47 @@ def test_fuzz_albedo_matches_reference_emission_attenuation(ref):
     w = _param(ref, material, "fuzz_weight")
     e_ref = (1.0 - d["emission"][i][:, 0] / lum) / w
     e = np.asarray(_fuzz_alb(jnp.asarray(d["wo"][i][:, 2]), _param(ref, material, "fuzz_roughness")))
-    # measured: max |difference| 0.0075 (E ranges 0.019 .. 0.68)
-    np.testing.assert_allclose(e, e_ref, atol=0.01)
+    # measured: max |difference| 0.0034 with our table (0.0075 with the MaterialX fits; E ranges 0.019 .. 0.68)
+    np.testing.assert_allclose(e, e_ref, atol=0.005)
+
+
+# ----------------------------------------------------------------------------- fuzz table generator
+
+
+def test_fuzz_table_sggx_sampler_matches_phase_function():
+    """The SGGX visible-normal sampler of fuzz_table reproduces its phase function (density in small cones)."""
+    rng = np.random.default_rng(11)
+    sigma = 0.25
+    wi = np.array([[0.6, 0.2, 0.5]]) / np.linalg.norm([0.6, 0.2, 0.5])
+    n = 200000
+    m = fuzz_table.sample_visible_normal(np.repeat(wi, n, 0), sigma, rng.random(n), rng.random(n))
+    c = np.sum(m * wi, -1, keepdims=True)
+    assert np.all(c >= -1e-12)  # visible normals face wi
+    wo = 2.0 * c * m - wi
+    v = rng.normal(size=(200000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    assert 4.0 * np.pi * fuzz_table.phase(np.repeat(wi, len(v), 0), v, sigma).mean() == pytest.approx(1.0, abs=0.01)
+    for tgt in ([-0.6, -0.2, 0.5], [0.3, -0.8, -0.2]):
+        tgt = np.asarray(tgt) / np.linalg.norm(tgt)
+        ca = np.cos(0.15)
+        dens = np.mean(wo @ tgt > ca) / (2.0 * np.pi * (1.0 - ca))
+        cone = v[v @ tgt > ca]
+        p = fuzz_table.phase(np.repeat(wi, len(cone), 0), cone, sigma).mean()
+        assert dens == pytest.approx(p, rel=0.05)
+
+
+@pytest.mark.parametrize("mu_i,alpha_j", [(6, 6), (20, 15), (3, 28)])
+def test_fuzz_table_reproduces_from_generator(mu_i, alpha_j):
+    """The shipped table is what fuzz_table.simulate gives at its nodes (R within Monte Carlo noise), and the
+    interpolating lookup returns the node values exactly."""
+    z = np.load(pathlib.Path(fuzz_table.__file__).with_name("data") / fuzz_table.OUT_NAME)
+    mu, alpha = float(z["mu"][mu_i]), float(z["alpha"][alpha_j])
+    r_sim, _ = fuzz_table.simulate(mu, alpha, 20000, np.random.default_rng(5))
+    r_tab = float(z["R"][mu_i, alpha_j])
+    assert abs(r_sim - r_tab) < 4.0 * np.sqrt(r_tab * (1.0 - r_tab) / 20000) + 1e-4
+    with jax.enable_x64(True):
+        mu_node, a_node = mu_i / 31.0, alpha_j / 31.0
+        a, b = fuzz_ltc_coefficients(jnp.asarray(mu_node), jnp.asarray(a_node))
+        assert float(a) == pytest.approx(float(z["A"][mu_i, alpha_j]), rel=1e-6)
+        assert float(b) == pytest.approx(float(z["B"][mu_i, alpha_j]), rel=1e-6, abs=1e-7)
+        assert float(fuzz_albedo(jnp.asarray(mu_node), jnp.asarray(a_node))) == pytest.approx(r_tab, rel=1e-6)

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from openpbr_fit._lobes.diffuse import eon_albedo
-from openpbr_fit._lobes.fresnel import fresnel_dielectric, fresnel_f82_tint
+from openpbr_fit._lobes.fresnel import fresnel_dielectric, metal_fresnel
 from openpbr_fit._lobes.microfacet import alpha_from_roughness, ggx_reflection
 from openpbr_fit._lobes.thin_film import (
     WAVELENGTHS_NM,
@@ -156,7 +156,14 @@ def test_thickness_zero_and_fade_equal_plain_fresnel():
     np.testing.assert_allclose(r_tiny, np.broadcast_to(f[:, None], r0.shape), atol=1e-5)
     f0, f82 = jnp.asarray([0.8, 0.6, 0.3]), jnp.asarray([1.0, 0.9, 0.7])
     m0 = np.asarray(_tf_cond(c, 1.5, 0.0, f0, f82))
-    np.testing.assert_allclose(m0, np.asarray(fresnel_f82_tint(c, f0, f82)), rtol=1e-6, atol=1e-7)
+    # film-free part = the metal lobe's own Fresnel: F82-tint with target specular_color * F_Schlick(1/7)
+    np.testing.assert_allclose(m0, np.asarray(metal_fresnel(c, f0, f82, 1.0)), rtol=1e-6, atol=1e-7)
+    schlick = f0 + (1.0 - f0) * (1.0 - c[:, None]) ** 5
+    target = f82 * (f0 + (1.0 - f0) * (6.0 / 7.0) ** 5)
+    np.testing.assert_allclose(np.asarray(_tf_cond(jnp.asarray([1.0 / 7.0]), 1.5, 0.0, f0, f82))[0], target,
+                               rtol=1e-5)  # the F82 target is met at mu = 1/7
+    # with specular_color = 1 the film-free metal is plain Schlick (spec "Metal")
+    np.testing.assert_allclose(np.asarray(_tf_cond(c, 1.5, 0.0, f0, jnp.ones(3))), schlick, rtol=1e-5, atol=1e-6)
     # presence: smoothstep(0, 30 nm)
     np.testing.assert_allclose(np.asarray(thin_film_presence(jnp.asarray([0.0, 0.015, 0.03, 0.5]))), [0, 0.5, 1, 1])
     # half-way through the fade: the mean of plain Fresnel and the (30+ nm style) Airy value at 15 nm

@@ -7,6 +7,9 @@ operation rather than the result afterwards, so no NaN reaches a derivative.
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 
 
@@ -27,6 +30,14 @@ def clamp01(x):
 
 
 def dot(a, b):
+    """Inner product over the last axis.
+
+    For 3-vectors it is written out as a0 b0 + a1 b1 + a2 b2: a ``reduce_sum`` over a size-3 axis becomes a
+    separate (XNNPACK) fusion on XLA CPU that breaks the element-wise fusion around it and costs several times
+    the arithmetic, in the value and far more in forward-mode Jacobians.
+    """
+    if jnp.shape(a)[-1:] == (3,) and jnp.shape(b)[-1:] == (3,):
+        return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
     return jnp.sum(a * b, axis=-1)
 
 
@@ -40,3 +51,131 @@ def normalize(v, eps: float = 1e-20):
 
 def lerp(a, b, t):
     return a + (b - a) * t
+
+
+def materialise(tree):
+    """Identity on a pytree of arrays that XLA computes into buffers of their own (not fused into consumers).
+
+    XLA fuses a chain of cheap element-wise ops into every consumer, even one that reads each element many
+    times -- such as the P columns of a forward-mode Jacobian, where a per-sample value or a per-material
+    tangent is broadcast against a (P, ...) array: the chain is then recomputed for every column.  Fusion does
+    not cross a conditional, so the values are passed through a ``lax.cond`` whose predicate is always true
+    but is not known to the compiler (not (x > inf), false for no x, NaN included); the other branch is never
+    taken.  Under jvp the tangents go through the same conditional (and it transposes, for reverse mode).
+    ``lax.optimization_barrier`` does not do this on XLA CPU (it does not stop fusion), and a division by a
+    run-time 1 is rewritten into a (fusible) multiplication.  Under vmap with a batched predicate the
+    conditional becomes a select and this is a plain identity.
+    """
+    leaves = jax.tree_util.tree_leaves(tree)
+    if not leaves:
+        return tree
+    probe = jnp.ravel(leaves[0])[0]
+    always = jnp.logical_not(probe > jnp.inf)
+    return jax.lax.cond(always, lambda t: t, lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
+
+
+@jax.custom_jvp
+def materialise_primal(tree):
+    """:func:`materialise` for the value only; tangents pass through unchanged (stay fused).
+
+    For per-sample intermediate values of an aggregate that its (P-column) tangent computation reads: the
+    value is computed once instead of once per Jacobian column, while the (P times larger) tangent is not
+    written to memory.
+    """
+    return materialise(tree)
+
+
+@materialise_primal.defjvp
+def _materialise_primal_jvp(primals, tangents):
+    return materialise_primal(primals[0]), tangents[0]
+
+
+def _partials(fun, primals, live, n_out):
+    """(fun(*primals), partials): partials[k] = d out_k / d primals[i] for i in live, stacked (len(live), ...).
+
+    One jvp batched over the live inputs (unit tangents), not over the caller's P Jacobian columns; the
+    primal value comes out of the same trace.
+    """
+    def g(*xs):
+        args = list(primals)
+        for i, x in zip(live, xs):
+            args[i] = x
+        return fun(*args)
+
+    xs = tuple(jnp.asarray(primals[i]) for i in live)
+    basis = tuple(jnp.stack([jnp.full_like(x, 1.0 if j == k else 0.0) for j in range(len(live))])
+                  for k, x in enumerate(xs))
+    out, d = jax.vmap(lambda *ts: jax.jvp(g, xs, ts), out_axes=(None, 0))(*basis)
+    return out, ((d,) if n_out == 1 else tuple(d))
+
+
+#: Also materialise the primal outputs of jvp_by_partials functions (a buffer per lobe value instead of
+#: fusing the lobe into its consumers, which recomputes its per-sample scalar parts for every colour channel).
+MATERIALISE_OUTPUTS = True
+
+
+def _materialised(fun):
+    @functools.wraps(fun)
+    def inner(*args):
+        return materialise(fun(*args))
+    return inner
+
+
+def jvp_by_partials(arg_kinds: str, out_kinds: str = "s"):
+    """Decorator: forward-mode derivative of an element-wise function assembled from per-input partials.
+
+    The wrapped function must be element-wise (with numpy broadcasting) in every argument that can carry a
+    derivative: output element [..., c] depends only on the matching element of each such argument.
+    ``arg_kinds`` has one letter per positional argument: ``s`` a scalar per sample (shape (...); broadcast
+    over the trailing channel axis of a ``c`` output, as ``x[..., None]``), ``c`` a channel-last RGB array
+    (..., 3) (or anything that broadcasts right-aligned against the outputs), ``n`` not element-wise (e.g.
+    direction vectors; a derivative with respect to it falls back to the plain jvp of the whole function).
+    ``out_kinds``: one letter per output (``s`` or ``c``); several letters mean the function returns a tuple.
+    Arguments must be arrays (static options: bind them before wrapping).
+
+    Why: under ``jax.jacfwd`` (a jvp batched over P tangent directions, as in the fitter) every primitive of
+    the function carries a (P, ...) tangent, so a lobe of a few hundred operations costs P times that in the
+    Jacobian.  Here the rule computes d out / d arg_i once for each of the few inputs that have a tangent
+    (a jvp batched over those inputs only, not over P) and forms the tangent as sum_i partial_i * t_i: a
+    handful of multiply-adds per Jacobian column.  It is the same linear map as the plain jvp, up to
+    rounding; reverse mode transposes it as usual.  The primal value, the partials and the incoming
+    tangents are materialised (see :func:`materialise`) so that XLA does not recompute them per column.
+    """
+    from jax.custom_derivatives import SymbolicZero
+
+    n_out = len(out_kinds)
+
+    def deco(fun):
+        wrapped = jax.custom_jvp(_materialised(fun) if MATERIALISE_OUTPUTS else fun)
+
+        def rule(primals, tangents):
+            if len(primals) != len(arg_kinds):
+                raise TypeError(f"{fun.__name__}: {len(primals)} arguments but arg_kinds={arg_kinds!r}")
+            live = [i for i, t in enumerate(tangents) if not isinstance(t, SymbolicZero)]
+            if any(arg_kinds[i] == "n" for i in live):
+                dense = [jnp.zeros_like(p) if isinstance(t, SymbolicZero) else t
+                         for p, t in zip(primals, tangents)]
+                return jax.jvp(fun, tuple(primals), tuple(dense))
+            if not live:
+                out = fun(*primals)
+                outs = (out,) if n_out == 1 else tuple(out)
+                zero = tuple(jnp.zeros_like(o) for o in outs)
+                return out, (zero[0] if n_out == 1 else zero)
+            out, partials = _partials(fun, primals, live, n_out)
+            outs = (out,) if n_out == 1 else tuple(out)
+            # Materialised as whole stacks (before slicing them per input: XLA would otherwise duplicate the
+            # fused computation of the stack into every slice).
+            outs, partials, ts = materialise((outs, partials, [tangents[i] for i in live]))
+            acc = [None] * n_out
+            for j, (i, t0) in enumerate(zip(live, ts)):
+                for k in range(n_out):
+                    t = t0[..., None] if arg_kinds[i] == "s" and out_kinds[k] == "c" else t0
+                    term = partials[k][j] * t
+                    acc[k] = term if acc[k] is None else acc[k] + term
+            t_out = tuple(jnp.broadcast_to(a, o.shape).astype(o.dtype) for o, a in zip(outs, acc))
+            return (outs[0] if n_out == 1 else outs), (t_out[0] if n_out == 1 else t_out)
+
+        wrapped.defjvp(rule, symbolic_zeros=True)
+        return wrapped
+
+    return deco

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._safe import safe_sqrt
+from ._safe import jvp_by_partials, materialise, safe_sqrt
 from .fresnel import metal_average_fresnel, metal_fresnel
 from .microfacet import ggx_reflection, isotropic_alpha
 
@@ -112,24 +112,32 @@ def _sqrt_axis(x, n: int):
     return i0, jnp.clip(w, 0.0, 1.0)
 
 
-def _corners(tab, coords, dtype):
+def _corners(tab, coords, dtype, offset=None):
     """Multilinear interpolation: all 2^d corner values in ONE gather from the flattened table.
 
     (A separate fancy-index per corner costs a dozen small ops each; one ``take`` of precomputed
-    flat offsets keeps the traced graph, and so compile time, small.)
+    flat offsets keeps the traced graph, and so compile time, small.)  ``coords`` give (i0, w) for the
+    trailing axes of ``tab``; ``offset`` (int array, optional) is added to the flat index, to pick one of
+    several stacked tables.  The corners are then combined by
+    nested lerps along each axis, written element-wise: a ``sum`` over the corner axis would be a separate
+    reduction fusion on XLA CPU, several times slower (and far slower in forward-mode Jacobians).
     """
     flat = _table(tab, dtype).reshape(-1)
-    shape = tab.shape
-    strides = [int(np.prod(shape[d + 1:])) for d in range(len(shape))]
+    nd = len(coords)
+    shape = tab.shape[tab.ndim - nd:]  # coords index the trailing axes; ``offset`` selects a leading block
+    strides = [int(np.prod(shape[d + 1:])) for d in range(nd)]
     base = sum(i * st for (i, _), st in zip(coords, strides))
-    corners = np.array(np.meshgrid(*[[0, 1]] * len(shape), indexing="ij")).reshape(len(shape), -1).T  # (2^d, d)
+    if offset is not None:
+        base = base + offset
+    corners = np.array(np.meshgrid(*[[0, 1]] * nd, indexing="ij")).reshape(nd, -1).T  # (2^d, d)
     offsets = jnp.asarray(corners @ np.asarray(strides), dtype=jnp.int32)
     values = jnp.take(flat, base[..., None] + offsets, mode="clip")
-    weight = 1.0
-    for d, (_, w) in enumerate(coords):
-        w = w[..., None]
-        weight = weight * jnp.where(jnp.asarray(corners[:, d] == 1), w, 1.0 - w)
-    return jnp.sum(weight * values, axis=-1)
+    # Corner k has bit d (most significant first) = its offset along axis d; lerp away the last axis first.
+    vals = [values[..., k] for k in range(2 ** nd)]
+    for d in reversed(range(nd)):
+        w = coords[d][1]
+        vals = [lo + (hi - lo) * w for lo, hi in zip(vals[0::2], vals[1::2])]
+    return vals[0]
 
 
 def _bilinear(tab, c0, c1, dtype):
@@ -166,7 +174,8 @@ def ggx_energy_complement(mu, alpha):
     z = _load("ggx_albedo.npz")
     n_r, n_mu = z["Ec"].shape
     mu = jnp.abs(jnp.asarray(mu, dt))
-    return _bilinear(z["Ec"], _uniform(_r_of_alpha(jnp.asarray(alpha, dt)), n_r), _uniform(mu, n_mu), dt)
+    c_r = materialise(_uniform(_r_of_alpha(jnp.asarray(alpha, dt)), n_r))  # once, not per gathered corner
+    return _bilinear(z["Ec"], c_r, _uniform(mu, n_mu), dt)
 
 
 def ggx_average_albedo(alpha):
@@ -200,13 +209,33 @@ def _dielectric_coords(alpha, eta, dt):
     return z, outside, _sqrt_axis(x, n_x), _uniform(q, n_x), c_r
 
 
+_SIDES: dict = {}
+
+
+def _sides(kind: str) -> np.ndarray:
+    """The outside and inside tables of ``kind`` stacked, (2, n, n_r, n_mu) (one array, made once)."""
+    t = _SIDES.get(kind)
+    if t is None:
+        z = _load("dielectric_albedo.npz")
+        t = _SIDES[kind] = np.stack([z[f"{kind}_outside"], z[f"{kind}_inside"]])
+    return t
+
+
 def _dielectric_3d(kind: str, mu, alpha, eta):
+    """Trilinear lookup in the outside (eta >= 1) or inside table: ONE gather from the two stacked tables.
+
+    The side is chosen per element on the coordinates (index, weight and table offset), so the value is the
+    selected table's interpolation exactly, without evaluating both.
+    """
     dt = _dtype(mu, alpha, eta)
     z, outside, c_x, c_q, c_r = _dielectric_coords(alpha, eta, dt)
-    c_mu = _uniform(jnp.abs(jnp.asarray(mu, dt)), z[f"{kind}_outside"].shape[2])
-    v_out = _trilinear(z[f"{kind}_outside"], c_x, c_r, c_mu, dt)
-    v_in = _trilinear(z[f"{kind}_inside"], c_q, c_r, c_mu, dt)
-    return jnp.where(outside, v_out, v_in)
+    tab = _sides(kind)
+    c_mu = _uniform(jnp.abs(jnp.asarray(mu, dt)), tab.shape[3])
+    c_side = (jnp.where(outside, c_x[0], c_q[0]), jnp.where(outside, c_x[1], c_q[1]))
+    offset = jnp.where(outside, 0, int(np.prod(tab.shape[1:]))).astype(jnp.int32)
+    # The (alpha, eta) coordinates are usually per material: computed once, not once per gathered corner.
+    c_side, c_r, offset = materialise((c_side, c_r, offset))
+    return _corners(tab, (c_side, c_r, c_mu), dt, offset)
 
 
 def _dielectric_2d(kind: str, alpha, eta):
@@ -217,6 +246,7 @@ def _dielectric_2d(kind: str, alpha, eta):
     return jnp.where(outside, v_out, v_in)
 
 
+@jvp_by_partials("sss")
 def dielectric_albedo(mu, alpha, eta):
     """E_R(mu): directional albedo of GGX reflection with exact dielectric Fresnel F(wo.h, eta).
 
@@ -265,6 +295,7 @@ def ggx_energy_compensation(mu_o, mu_i, alpha):
     return jnp.where(jnp.asarray(mu_o) > 0.0, _kc_value(ec_o, ec_i, ec_avg, mu_i), 0.0)
 
 
+@jvp_by_partials("nnsc", "c")
 def ggx_ms_compensation(wo, wi, alpha, f_avg_rgb):
     """Multiple-scattering compensation of a microfacet reflection lobe: RGB value (..., 3).
 
@@ -304,6 +335,7 @@ def dielectric_diffuse_compensation(mu_o, mu_i, alpha, eta):
     return ec_o * ec_i / ec_avg
 
 
+@jvp_by_partials("nnss")
 def dielectric_ms_compensation(wo, wi, alpha, eta):
     """Compensation lobe (scalar value f_ms |cos_i|) of a rough transmissive dielectric interface, wo_z > 0.
 

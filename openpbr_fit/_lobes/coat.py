@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import jax.numpy as jnp
 
-from ._safe import lerp, safe_sqrt
+from ._safe import jvp_by_partials, lerp, safe_sqrt
 from .fresnel import fresnel_dielectric
 
 __all__ = [
@@ -70,6 +70,7 @@ def _colour_power(colour, p):
     return jnp.where(ok, jnp.exp(jnp.log(c) * p), 0.0)
 
 
+@jvp_by_partials("sscs", "c")
 def coat_transmittance(mu_i, mu_o, coat_color, coat_ior):
     """Two-way coat absorption T_coat^(1/mu_i^t + 1/mu_o^t) = coat_color^((1/mu_i^t + 1/mu_o^t) / 2) (RGB).
 
@@ -80,6 +81,7 @@ def coat_transmittance(mu_i, mu_o, coat_color, coat_ior):
     return _colour_power(coat_color, p[..., None])
 
 
+@jvp_by_partials("scs", "c")
 def coat_transmittance_one_way(mu, coat_color, coat_ior):
     """One passage through the coat, T_coat^(1/mu^t) = coat_color^(1 / (2 mu^t)) (used for emission)."""
     p = 0.5 / refracted_cosine(mu, coat_ior)
@@ -89,12 +91,15 @@ def coat_transmittance_one_way(mu, coat_color, coat_ior):
 def average_fresnel(eta):
     """Hemispherical average E_F(eta) = 2 int_0^1 F(mu, eta) mu dmu of the exact dielectric Fresnel (8-point Gauss-Legendre)."""
     eta = jnp.asarray(eta)
+    # One Fresnel evaluation at all nodes (a small graph), summed node by node in the same order as a loop.
+    f = fresnel_dielectric(jnp.asarray(_GL_MU, dtype=eta.dtype), eta[..., None])
     total = jnp.zeros_like(eta)
-    for mu, w in zip(_GL_MU, _GL_WMU):
-        total = total + w * fresnel_dielectric(jnp.asarray(mu, dtype=eta.dtype), eta)
+    for k, w in enumerate(_GL_WMU):
+        total = total + w * f[..., k]
     return total
 
 
+@jvp_by_partials("sss")
 def internal_reflection_coefficient(mu_o, coat_eta, base_roughness):
     """K = lerp(K_s, K_r, r_b): K_s = F(mu_o, eta_c), K_r = 1 - (1 - E_F(eta_c)) / eta_c^2 (spec eqs. 66-68)."""
     k_s = fresnel_dielectric(mu_o, coat_eta)

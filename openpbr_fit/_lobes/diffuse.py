@@ -43,7 +43,7 @@ import math
 
 import jax.numpy as jnp
 
-from ._safe import dot
+from ._safe import dot, jvp_by_partials
 
 __all__ = ["eon_diffuse", "eon_albedo", "fon_albedo"]
 
@@ -87,6 +87,7 @@ def _rho_ms(albedo_rgb, roughness):
     return albedo_rgb * albedo_rgb * avg / (1.0 - albedo_rgb * one_minus_avg)
 
 
+@jvp_by_partials("nncs", "c")
 def eon_diffuse(wo, wi, albedo_rgb, roughness):
     """EON diffuse BRDF value f * |wi.z| (RGB).
 

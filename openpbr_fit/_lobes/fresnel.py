@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._safe import safe_sqrt
+from ._safe import jvp_by_partials, safe_sqrt
 
 __all__ = [
     "F0_CAP",
@@ -30,6 +30,7 @@ F0_CAP = 0.9999
 MU_BAR = 1.0 / 7.0
 
 
+@jvp_by_partials("ss")
 def fresnel_dielectric(cos_i, eta):
     """Exact unpolarised Fresnel reflectance of a dielectric interface.
 
@@ -104,6 +105,7 @@ def fresnel_f82_tint(mu, f0_rgb, f82_rgb):
     return jnp.clip(f, 0.0, 1.0)
 
 
+@jvp_by_partials("sccs", "c")
 def metal_fresnel(mu, f0_rgb, specular_color, specular_weight):
     """OpenPBR metal Fresnel F_metal(mu) = specular_weight * F82(mu) (spec "Metal" section).
 

@@ -15,74 +15,91 @@ evaluated in the frame rotated about n so that wo lies in the +x half of the x-z
 how the LTC was fitted; Adobe's openpbr-bsdf rotates wi by -phi_o before evaluating,
 MaterialX builds X = normalize(wo - n mu_o): the same frame).
 
-The authors tabulated (A, B, E_fuzz) on a 32x32 (mu_o, a) grid fitted to the volumetric SGGX
-fibre layer ("Volume" table, used by Adobe's reference). We do not copy tables; instead we use
-the published closed-form fits of those quantities in MaterialX's
-libraries/pbrlib/genglsl/lib/mx_microfacet_sheen.glsl (functions mx_zeltner_sheen_dir_albedo,
-mx_zeltner_sheen_ltc_aInv, mx_zeltner_sheen_ltc_bInv, "adapted from tizian/ltc-sheen";
-Apache-2.0). With x = mu_o, y = a:
+The authors tabulated (A, B, E_fuzz) on a 32x32 (mu_o, a) grid fitted to a volumetric SGGX fibre
+layer ("Volume" table, which Adobe's openpbr-bsdf interpolates bilinearly).  We do not copy that table:
+``data/fuzz_ltc.npz`` is our own, made by ``python -m openpbr_fit._lobes.fuzz_table`` (a random-walk
+simulation of the same volumetric layer -- unit density and thickness, albedo 1, fibre SGGX with
+sigma = a^2, 16 bounces -- and an L3 LTC fit per node; see that module).  Grid nodes mu_k = k/31,
+a_j = j/31 (the first row/column simulated at 0.01); lookups are bilinear in (mu_o, a), clamped to the
+grid (values and jacfwd/grad finite everywhere, derivative 0 outside [0, 1]).
 
-    E_fuzz = exp(-((x - m)/s)^2 / 2) / (s sqrt(2 pi)) + o,
-        s = y (0.0206607 + 1.58491 y) / (0.0379424 + y (1.32227 + y)),
-        m = y (-0.193854 + y (-1.14885 + y (1.7932 - 0.95943 y^2))) / (0.046391 + y),
-        o = y (0.000654023 + (-0.0207818 + 0.119681 y) y) / (1.26264 + y (-1.92021 + y)),
-    A = (2.58126 x + 0.813703 y) y / (1 + 0.310327 x^2 + 2.60994 x y),
-    B = sqrt(1 - x) (y - 1) y^3 / (0.0000254053 + 1.71228 x - 1.71506 x y + 1.34174 y^2).
-
-As in MaterialX, the roughness is clamped to [0.01, 1] (the fits degenerate at y = 0: s -> 0,
-A -> 0); below 0.01 the derivative with respect to roughness is therefore 0. E_fuzz is clipped
-to [0, 1].
+Before this table the published closed-form fits of MaterialX (mx_microfacet_sheen.glsl, "adapted from
+tizian/ltc-sheen") were used; they depart from the volumetric model at low roughness (E_fuzz too high by
+~50 % at a = 0.2, grazing views), giving p95 errors of 46 % / 17 % against the reference at a = 0.2 / 0.5.
 
 Directions are in the local shading frame (n = +z); "value" means f * |cos theta_i|.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.resources
 import math
 
+import jax
 import jax.numpy as jnp
-
-from ._safe import safe_sqrt
+import numpy as np
 
 __all__ = ["fuzz_reflection", "fuzz_albedo", "fuzz_ltc_pdf", "fuzz_ltc_coefficients", "FUZZ_MIN_ROUGHNESS"]
 
-FUZZ_MIN_ROUGHNESS = 0.01
+FUZZ_MIN_ROUGHNESS = 0.0  # the table covers roughness 0 (simulated at 0.01); kept for API compatibility
 _INV_PI = 1.0 / math.pi
-_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_TABLE = "fuzz_ltc.npz"
 
 
-def _clamped_roughness(roughness):
-    return jnp.clip(roughness, FUZZ_MIN_ROUGHNESS, 1.0)
+@functools.lru_cache(maxsize=None)
+def _load() -> dict[str, np.ndarray]:
+    ref = importlib.resources.files(__package__).joinpath("data", _TABLE)
+    with ref.open("rb") as fh, np.load(fh) as z:
+        # [mu, alpha] -> stacked (3, N_MU, N_ALPHA): A, B, R
+        return {"abr": np.stack([z["A"], z["B"], z["R"]]).astype(np.float64), "shape": z["A"].shape}
 
 
-def _albedo_fit(x, y):
-    """Gaussian-plus-offset fit of E_fuzz(x = mu_o, y = roughness) (MaterialX, see module doc)."""
-    s = y * (0.0206607 + 1.58491 * y) / (0.0379424 + y * (1.32227 + y))
-    m = y * (-0.193854 + y * (-1.14885 + y * (1.7932 - 0.95943 * y * y))) / (0.046391 + y)
-    o = y * (0.000654023 + (-0.0207818 + 0.119681 * y) * y) / (1.26264 + y * (-1.92021 + y))
-    z = (x - m) / s
-    return jnp.exp(-0.5 * z * z) * _INV_SQRT_2PI / s + o
+_DEVICE: dict = {}
+
+
+def _table(dtype):
+    key = jnp.dtype(dtype).name
+    t = _DEVICE.get(key)
+    if t is None:
+        with jax.ensure_compile_time_eval():
+            t = _DEVICE[key] = jnp.asarray(_load()["abr"], dtype)
+    return t
+
+
+def _cell(u, n: int):
+    t = jnp.clip(u, 0.0, 1.0) * (n - 1.0)
+    i0 = jnp.clip(jnp.floor(t), 0, n - 2).astype(jnp.int32)
+    return i0, t - i0
+
+
+def _lookup(mu, roughness):
+    """Bilinear (A, B, R) at (mu, roughness) on the uniform k/(n-1) grid, each of the broadcast shape."""
+    dtype = jnp.result_type(jnp.asarray(mu), jnp.asarray(roughness), float)
+    mu, roughness = jnp.broadcast_arrays(jnp.asarray(mu, dtype), jnp.asarray(roughness, dtype))
+    tab = _table(dtype)
+    n_mu, n_a = tab.shape[1], tab.shape[2]
+    i, wi = _cell(mu, n_mu)
+    j, wj = _cell(roughness, n_a)
+    flat = tab.reshape(3, n_mu * n_a)
+    base = i * n_a + j
+    c00 = jnp.take(flat, base, axis=1)
+    c01 = jnp.take(flat, base + 1, axis=1)
+    c10 = jnp.take(flat, base + n_a, axis=1)
+    c11 = jnp.take(flat, base + n_a + 1, axis=1)
+    v = (c00 * (1.0 - wj) + c01 * wj) * (1.0 - wi) + (c10 * (1.0 - wj) + c11 * wj) * wi
+    return v[0], v[1], v[2]
 
 
 def fuzz_ltc_coefficients(mu, roughness):
     """(A, B) of the inverse LTC matrix M^-1 = [[A,0,B],[0,A,0],[0,0,1]] for view cosine mu."""
-    x = jnp.clip(mu, 0.0, 1.0)
-    y = _clamped_roughness(roughness)
-    a_inv = (2.58126 * x + 0.813703 * y) * y / (1.0 + 0.310327 * x * x + 2.60994 * x * y)
-    b_inv = (
-        safe_sqrt(1.0 - x)
-        * (y - 1.0)
-        * (y * y * y)
-        / (0.0000254053 + 1.71228 * x - 1.71506 * x * y + 1.34174 * y * y)
-    )
+    a_inv, b_inv, _ = _lookup(mu, roughness)
     return a_inv, b_inv
 
 
 def fuzz_albedo(mu, roughness):
     """E_fuzz(mu_o, roughness): directional reflectance of the white fuzz lobe, in [0, 1]."""
-    x = jnp.clip(mu, 0.0, 1.0)
-    y = _clamped_roughness(roughness)
-    return jnp.clip(_albedo_fit(x, y), 0.0, 1.0)
+    return jnp.clip(_lookup(mu, roughness)[2], 0.0, 1.0)
 
 
 def fuzz_ltc_pdf(wo, wi, roughness):

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._safe import dot, safe_div
+from ._safe import dot, jvp_by_partials, safe_div
 
 __all__ = [
     "ALPHA_MIN",
@@ -148,21 +148,22 @@ def smith_g2_separable(wo, wi, alpha_t, alpha_b):
     return smith_g1(wo, alpha_t, alpha_b) * smith_g1(wi, alpha_t, alpha_b)
 
 
-def ggx_reflection(wo, wi, alpha_t, alpha_b, height_correlated: bool = HEIGHT_CORRELATED):
-    """GGX reflection without Fresnel: value = D(h) G2(wo, wi) / (4 |wo_z|) (= f |cos theta_i| with F = 1).
-
-    G2 is the separable G1(wo) G1(wi) by default (as Adobe's reference, and as the albedo tables of albedo.py
-    assume); ``height_correlated=True`` selects 1 / (1 + Lambda_o + Lambda_i) (static Python flag).
-    Returns (value, cos_d) with h = normalize(wo + wi) and cos_d = dot(wi, h) clipped to [0, 1] (the angle to
-    use in the Fresnel factor).  value = 0 if wo_z <= 0 or wi_z <= 0.
-    """
+def _reflection_half_vector(wo, wi):
+    """(h, valid): h = normalize(wo + wi) where wo_z > 0 and wi_z > 0 (else +z), and that validity mask."""
     zo = wo[..., 2]
     zi = wi[..., 2]
     valid = (zo > 0.0) & (zi > 0.0)
     hv = wo + wi
     hv = jnp.where(valid[..., None], hv, jnp.asarray([0.0, 0.0, 1.0], dtype=hv.dtype))
     inv_len = 1.0 / jnp.sqrt(jnp.maximum(dot(hv, hv), 1e-30))
-    h = hv * inv_len[..., None]
+    return hv * inv_len[..., None], valid
+
+
+def _ggx_reflection_value(wo, wi, h, alpha_t, alpha_b, height_correlated):
+    """D G2 / (4 |wo_z|) with h = _reflection_half_vector(wo, wi)[0]; 0 unless wo_z > 0 and wi_z > 0."""
+    zo = wo[..., 2]
+    zi = wi[..., 2]
+    valid = (zo > 0.0) & (zi > 0.0)
     d = ggx_ndf(h, alpha_t, alpha_b)
     zo_c = jnp.where(valid, zo, 1.0)
     zi_c = jnp.where(valid, zi, 1.0)
@@ -174,7 +175,27 @@ def ggx_reflection(wo, wi, alpha_t, alpha_b, height_correlated: bool = HEIGHT_CO
     else:
         # D G1o G1i / (4 zo) with G1 = 2 z / (z + s)
         value = d * safe_div(zi_c, (zo_c + so) * (zi_c + si))
-    value = jnp.where(valid, value, 0.0)
+    return jnp.where(valid, value, 0.0)
+
+
+# Derivatives with respect to the alphas from per-input partials (see _safe.jvp_by_partials).
+_ggx_reflection_separable = jvp_by_partials("nnnss")(
+    lambda wo, wi, h, alpha_t, alpha_b: _ggx_reflection_value(wo, wi, h, alpha_t, alpha_b, False))
+_ggx_reflection_correlated = jvp_by_partials("nnnss")(
+    lambda wo, wi, h, alpha_t, alpha_b: _ggx_reflection_value(wo, wi, h, alpha_t, alpha_b, True))
+
+
+def ggx_reflection(wo, wi, alpha_t, alpha_b, height_correlated: bool = HEIGHT_CORRELATED):
+    """GGX reflection without Fresnel: value = D(h) G2(wo, wi) / (4 |wo_z|) (= f |cos theta_i| with F = 1).
+
+    G2 is the separable G1(wo) G1(wi) by default (as Adobe's reference, and as the albedo tables of albedo.py
+    assume); ``height_correlated=True`` selects 1 / (1 + Lambda_o + Lambda_i) (static Python flag).
+    Returns (value, cos_d) with h = normalize(wo + wi) and cos_d = dot(wi, h) clipped to [0, 1] (the angle to
+    use in the Fresnel factor).  value = 0 if wo_z <= 0 or wi_z <= 0.
+    """
+    lobe = _ggx_reflection_correlated if height_correlated else _ggx_reflection_separable
+    h, _ = _reflection_half_vector(wo, wi)
+    value = lobe(wo, wi, h, alpha_t, alpha_b)
     cos_d = jnp.clip(dot(wi, h), 0.0, 1.0)
     return value, cos_d
 

@@ -13,6 +13,11 @@ JCGT 7(4)) with a seeded, stratified (jittered K x K) sample set:
 (E_T is the view-side albedo of ``ggx_transmission(..., adjoint=True)``).  Hemispherical averages
 E_avg = 2 int_0^1 E(mu) mu dmu use Gauss-Legendre nodes in mu with the same estimator.
 
+The F = 1 table (``ggx_albedo.npz``, used by the metal multiple-scattering compensation) is instead a deterministic
+quadrature over half vectors (``ggx_albedo_quadrature``): there the loss 1 - E is small and dominated by GGX's heavy
+tail reflecting light below the horizon, a rare event the Monte Carlo estimator resolved poorly (10-15 % off at
+roughness 0.2, far worse below 0.13).  ``python -m openpbr_fit._lobes.tables ggx`` regenerates only that table.
+
 Grids (alpha = ALPHA_MIN + r^2, the lobes' own floor):
     r   (roughness = sqrt(alpha))  uniform in [0, 1]
     mu  (cos theta_o)              uniform in [0, 1] (mu = 0 is evaluated at 1e-4: the limit of E as mu -> 0)
@@ -38,11 +43,12 @@ DATA_DIR = pathlib.Path(__file__).with_name("data")
 N_MU = 48
 N_R = 40
 N_X = 33
-N_MU_METAL = 32  # same 32 x 32 (roughness, cos) node grid as Adobe's ideal-metal tables
-N_R_METAL = 32
+N_MU_METAL = 64  # (roughness, cos) node grid of the F = 1 table (finer than Adobe's 32 x 32: 1 - E is steep)
+N_R_METAL = 64
+N_QUAD_X = 1200  # log-tan(theta_h) nodes of the F = 1 quadrature
+N_QUAD_PHI = 256  # phi nodes on [0, pi]
 N_GAUSS = 32
 K_STRAT = 24  # K x K stratified samples per dielectric table entry
-K_STRAT_METAL = 96  # K x K stratified samples per F = 1 table entry (small 1 - E needs precision)
 SEED = 20240611
 
 UNORM = 65535.0
@@ -159,6 +165,74 @@ def _to_unorm(a: np.ndarray) -> np.ndarray:
     return np.round(np.clip(a, 0.0, 1.0) * UNORM).astype(np.uint16)
 
 
+def ggx_albedo_quadrature(mu: np.ndarray, alpha: float, n_x: int = N_QUAD_X, n_phi: int = N_QUAD_PHI) -> np.ndarray:
+    """Deterministic E(mu) of GGX reflection with F = 1 and separable Smith G2, for an array of mu at one alpha.
+
+    E(mu) = int D(h) G1(wo) G1(wi) (wo.h) / mu dw_h over half vectors with wo.h > 0 and wi = reflect(wo, h) above
+    the horizon.  theta_h is parametrised by x = log tan(theta_h) on [log(alpha) - 14, log(alpha) + 14] (midpoint
+    rule, dtheta = sin cos dx: it resolves both the peak and GGX's heavy tail, whose below-horizon part carries
+    most of the loss 1 - E at low roughness, e.g. ~alpha^2 at mu = 1), phi by the midpoint rule on [0, pi] (the
+    integrand is symmetric).  Converged to ~1e-4 relative in 1 - E.
+    """
+    x = np.linspace(np.log(alpha) - 14.0, np.log(alpha) + 14.0, n_x)
+    dx = x[1] - x[0]
+    th = np.arctan(np.exp(x))
+    c, s = np.cos(th), np.sin(th)
+    t2 = (s / c) ** 2
+    d = 1.0 / (np.pi * alpha * alpha * c**4 * (1.0 + t2 / (alpha * alpha)) ** 2)
+    w_th = d * s * (s * c * dx)  # D(h) sin(theta) dtheta
+    ph = (np.arange(n_phi) + 0.5) / n_phi * np.pi
+    cp = np.cos(ph)
+    out = np.empty(np.size(mu))
+    for k, m in enumerate(np.atleast_1d(mu)):
+        m = max(float(m), 1e-4)
+        so = np.sqrt(max(1.0 - m * m, 0.0))
+        oh = so * s[:, None] * cp[None, :] + m * c[:, None]  # wo.h
+        zi = 2.0 * oh * c[:, None] - m  # wi.z
+        ok = (oh > 0.0) & (zi > 0.0)
+        zc = np.clip(zi, 1e-150, 1.0)
+        lam_i = 0.5 * (np.sqrt(1.0 + alpha * alpha * (1.0 - zc * zc) / (zc * zc)) - 1.0)
+        lam_o = 0.5 * (np.sqrt(1.0 + alpha * alpha * (1.0 - m * m) / (m * m)) - 1.0)
+        g2 = 1.0 / ((1.0 + lam_o) * (1.0 + lam_i))
+        val = np.where(ok, g2 * oh / m, 0.0) * w_th[:, None]
+        out[k] = 2.0 * val.sum() * (np.pi / n_phi)
+    return out
+
+
+def generate_ggx(out_dir: pathlib.Path = DATA_DIR, verbose: bool = True) -> None:
+    """ggx_albedo.npz: 1 - E of GGX with F = 1 ("ideal metal") by deterministic quadrature.
+
+    (Earlier versions used the stratified VNDF Monte Carlo estimator of the dielectric tables here; with F = 1 the
+    loss 1 - E is a rare event at low roughness -- light reflected below the horizon by GGX's tail -- and the
+    estimate was off by 10-15 % at roughness 0.2 and by factors of 2 to 1e4 below roughness 0.13.)
+    """
+    t0 = time.time()
+    gl_x, gl_w = np.polynomial.legendre.leggauss(N_GAUSS)
+    gmu = 0.5 * (gl_x + 1.0)
+    gw = 0.5 * gl_w
+    r_m = np.linspace(0.0, 1.0, N_R_METAL)
+    mu_m = np.linspace(0.0, 1.0, N_MU_METAL)
+    ec = np.empty((N_R_METAL, N_MU_METAL))
+    ec_avg = np.empty(N_R_METAL)
+    for i, r in enumerate(r_m):
+        a = ALPHA_MIN + r * r
+        ec[i] = 1.0 - ggx_albedo_quadrature(mu_m, a)
+        ec_avg[i] = 1.0 - 2.0 * (ggx_albedo_quadrature(gmu, a) * gmu * gw).sum()
+    ec = np.clip(ec, 0.0, 1.0)
+    ec_avg = np.clip(ec_avg, 0.0, 1.0)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        out_dir / "ggx_albedo.npz",
+        roughness=r_m, mu=mu_m, Ec=ec.astype(np.float32), Ec_avg=ec_avg.astype(np.float32),
+        note=np.array("Ec = 1 - E(mu, r) of GGX reflection with F = 1 (separable Smith), alpha = 1e-6 + r^2, "
+                      "[r, mu], float32 (the complement keeps relative precision at low roughness); "
+                      "Ec_avg = 1 - 2 int E mu dmu (32-point Gauss-Legendre); deterministic quadrature "
+                      "(tables.ggx_albedo_quadrature); generated by openpbr_fit._lobes.tables"),
+    )
+    if verbose:
+        print(f"ggx_albedo.npz done ({time.time() - t0:.1f} s)")
+
+
 def generate(k: int = K_STRAT, seed: int = SEED, out_dir: pathlib.Path = DATA_DIR, verbose: bool = True) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     u1, u2 = _samples(k, seed)
@@ -167,25 +241,8 @@ def generate(k: int = K_STRAT, seed: int = SEED, out_dir: pathlib.Path = DATA_DI
     gw = 0.5 * gl_w  # weights on [0, 1]
     t0 = time.time()
 
-    # ---- GGX with F = 1 ("ideal metal") ----
-    u1m, u2m = _samples(K_STRAT_METAL, seed + 1)
-    r_m = np.linspace(0.0, 1.0, N_R_METAL)
-    mu_m = np.linspace(0.0, 1.0, N_MU_METAL)
-    R, M = np.meshgrid(r_m, mu_m, indexing="ij")
-    e_m, _ = _chunked(M.ravel(), ALPHA_MIN + R.ravel() ** 2, None, u1m, u2m, chunk=32)
-    e_m = e_m.reshape(R.shape)
-    R, G = np.meshgrid(r_m, gmu, indexing="ij")
-    e_g, _ = _chunked(G.ravel(), ALPHA_MIN + R.ravel() ** 2, None, u1m, u2m, chunk=32)
-    e_avg_m = 2.0 * (e_g.reshape(R.shape) * gmu * gw).sum(axis=1)
-    np.savez_compressed(
-        out_dir / "ggx_albedo.npz",
-        roughness=r_m, mu=mu_m, Ec=(1.0 - e_m).astype(np.float32), Ec_avg=(1.0 - e_avg_m).astype(np.float32),
-        note=np.array("Ec = 1 - E(mu, r) of GGX reflection with F = 1 (separable Smith), alpha = 1e-6 + r^2, "
-                      "[r, mu], float32 (the complement keeps relative precision at low roughness); "
-                      "Ec_avg = 1 - 2 int E mu dmu; generated by openpbr_fit._lobes.tables"),
-    )
-    if verbose:
-        print(f"ggx_albedo.npz done ({time.time() - t0:.1f} s)")
+    generate_ggx(out_dir, verbose=verbose)
+    t0 = time.time()
 
     # ---- dielectric, both sides ----
     r_d = np.linspace(0.0, 1.0, N_R)
@@ -213,4 +270,9 @@ def generate(k: int = K_STRAT, seed: int = SEED, out_dir: pathlib.Path = DATA_DI
 
 
 if __name__ == "__main__":
-    generate()
+    import sys
+
+    if sys.argv[1:] == ["ggx"]:
+        generate_ggx()  # only the F = 1 table (seconds); the dielectric tables take much longer
+    else:
+        generate()

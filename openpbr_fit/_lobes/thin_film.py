@@ -25,7 +25,8 @@ only, code written here):
   spectral averaging (no desaturation either: that is a rasteriser-only path there);
 - total internal reflection at the outer interface (film_ior < outside_ior) gives R = 1;
 - the film fades in smoothly below 30 nm: the result is ``lerp(F_plain, R_airy, smoothstep(0, 30 nm, d))``
-  where F_plain is the base Fresnel without film (exact dielectric Fresnel, or F82-tint for metals), so
+  where F_plain is the base Fresnel without film (exact dielectric Fresnel, or the spec's metal F82-tint
+  Fresnel with target specular_color * F_Schlick(1/7), exactly the film-free metal lobe's), so
   thickness 0 is exactly the film-free Fresnel.  The ``thin_film_weight`` blend (another lerp with F_plain)
   is left to the caller;
 - the metal's complex IOR comes from its F82-tint colours by Gulbrandsen 2014 ("Artist Friendly
@@ -45,7 +46,7 @@ import math
 import jax.numpy as jnp
 
 from ._safe import safe_sqrt
-from .fresnel import fresnel_dielectric, fresnel_f82_tint
+from .fresnel import fresnel_dielectric, metal_fresnel
 
 __all__ = [
     "WAVELENGTHS_NM",
@@ -232,9 +233,12 @@ def thin_film_conductor(cos_i, film_ior, thickness_um, f0_rgb, f82_rgb, outside_
     """RGB reflectance of a metal (F82-tint colours f0_rgb, f82_rgb) under a thin film.
 
     cos_i, film_ior, thickness_um, outside_ior: (...); f0_rgb, f82_rgb: (..., 3) (f0 = OpenPBR
-    base_weight * base_color, f82 = specular_color; the specular_weight / metalness factor is the
-    caller's).  The metal's complex IOR per channel is gulbrandsen_complex_ior(f0, f82).  Returns (..., 3):
-    lerp(fresnel_f82_tint(cos_i, f0, f82), Airy reflectance, thin_film_presence(thickness)).
+    base_weight * base_color, f82 = specular_color, the edge *tint*; the specular_weight / metalness factor
+    is the caller's).  The metal's complex IOR per channel is gulbrandsen_complex_ior(f0, f82) (edge tint
+    g = specular_color, as Adobe's openpbr-bsdf).  Returns (..., 3):
+    lerp(F_metal(cos_i), Airy reflectance, thin_film_presence(thickness)), with the film-free
+    F_metal = metal_fresnel(cos_i, f0, specular_color, 1) = F82-tint with target specular_color * F_Schlick(1/7)
+    (the spec's metal Fresnel, identical to the metal lobe without a film).
     ``outside_ior`` (an extension of API.md's signature) is the medium above the film (1, or the coat).
     """
     dtype = _dtype(cos_i, film_ior, thickness_um, f0_rgb, f82_rgb, outside_ior)
@@ -247,6 +251,10 @@ def thin_film_conductor(cos_i, film_ior, thickness_um, f0_rgb, f82_rgb, outside_
     airy = airy_reflectance(
         c, outside_ior[..., None], film_ior[..., None], n3, k3, d_nm, _wavelengths(dtype)
     )
-    plain = fresnel_f82_tint(jnp.clip(cos_i, 0.0, 1.0), f0_rgb, f82_rgb)
+    # Film-free part: the OpenPBR metal Fresnel (spec "Metal"), i.e. F82-tint with the target reflectance
+    # F(1/7) = specular_color * F_Schlick(1/7) -- the same convention as the metal lobe without a film
+    # (specular_weight is the caller's).  f82_rgb is the specular_color *tint*, not an absolute F(1/7).
+    one = jnp.ones_like(cos_i)
+    plain = metal_fresnel(jnp.clip(cos_i, 0.0, 1.0), f0_rgb, f82_rgb, one)
     w = thin_film_presence(thickness_um)[..., None]
     return plain + (airy - plain) * w

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._safe import safe_sqrt
+from ._safe import jvp_by_partials, safe_sqrt
 from .diffuse import eon_diffuse
 from .fresnel import fresnel_dielectric
 from .microfacet import ggx_reflection, ggx_transmission
@@ -101,6 +101,7 @@ def dispersion_iors(ior, dispersion_scale, abbe_number):
     return cauchy_ior(ior, scale, abbe, lam)
 
 
+@jvp_by_partials("nnsss")
 def rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta):
     """Rough dielectric transmission value (Walter et al. 2007, GGX), with its Fresnel factor.
 
