@@ -291,6 +291,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                     "../shared/openpbr-spec/examples beside the repository, else tests/data/openpbr_spec/examples)")
     ap.add_argument("--quick", action="store_true", help=f"{len(QUICK_MATERIALS)} materials, clean, 32 px; no README")
     ap.add_argument("--limit", type=int, default=None, help="only the first N opaque materials (no README)")
+    ap.add_argument("--readme", action="store_true", help="write the README section even for a --limit run")
     ap.add_argument("--jobs", type=int, default=1, help="fits run in parallel (default 1)")
     ap.add_argument("--size", type=int, default=None, help="capture size in pixels (default 64, quick 32)")
     ap.add_argument("--noise", type=float, default=NOISE, help="relative noise of the noisy captures (default 0.01)")
@@ -304,6 +305,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         raise SystemExit(f"{examples}: no opaque example materials")
     if args.quick:
         materials = [m for m in materials if m[0] in QUICK_MATERIALS]
+    available = len(materials)
     if args.limit is not None:
         materials = materials[:args.limit]
     size = args.size or (32 if args.quick else 64)
@@ -336,7 +338,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     total = time.perf_counter() - t_start
-    head = (f"Written by `python experiments/recovery.py`: {len(materials)} opaque example materials of the "
+    subset = "" if len(materials) == available else f" (the first {len(materials)} of {available}: --limit)"
+    head = (f"Written by `python experiments/recovery.py{'' if not subset else f' --limit {len(materials)} --readme'}`: "
+            f"{len(materials)}{subset} opaque example materials of the "
             f"specification ({examples.name}/), each rendered with our BSDF into a {size}x{size} sphere capture "
             f"with {len(LIGHTS)} lights" + ("" if args.quick else f", clean and with {100 * args.noise:g} % noise")
             + f", and fitted by `openpbr-fit fit FOLDER` with its default settings in a fresh process "
@@ -346,7 +350,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             f"layers' parameters; the weight of a layer only the fit has; anything else the truth sets.")
     stem = "recovery_quick" if args.quick else "recovery"
     text = write_outputs(rows, Path(args.out), stem, head)
-    if not args.quick and args.limit is None:
+    if not args.quick and (args.limit is None or args.readme):
         replace_section("recovery", text)
     print(f"wrote {Path(args.out) / (stem + '.md')} in {total:.0f} s")
     return 0
