@@ -6,7 +6,9 @@ For each structure (diffuse-only, plastic, metal, coated, fuzzy, thin-film, full
 (float32, float64): samples/s of evaluate_bsdf (jit, N direction pairs), samples/s of the dense
 forward-mode Jacobian with respect to every free float/colour parameter of that structure, and the
 compile time of each.  Writes experiments/results/bench_bsdf.md and the README section
-`bsdf-throughput`.
+`bsdf-throughput`.  ``--only`` / ``--dtype`` restrict the run to some structures / dtypes (repeatable; e.g.
+``--only "full opaque" --dtype float32``): such a partial run writes DIR/bench_bsdf_partial.md and leaves the
+README alone, as ``--quick`` does (DIR/bench_bsdf_quick.md).
 """
 
 from __future__ import annotations

@@ -37,6 +37,13 @@ Choices (all inside what the specification allows):
 * geometry_opacity scales the whole non-delta BSDF and the emission (the transparent delta lobe is not
   part of a BSDF evaluation at fixed directions).
 
+Derivatives (performance; values are unaffected).  The fitter differentiates in forward mode with a jvp
+batched over all P free parameters (``jax.jacfwd``).  Done naively every per-sample primitive would carry a
+P-wide tangent.  Instead the lobes are wrapped with ``_lobes._safe.jvp_by_partials``: each lobe computes its
+partial derivatives with respect to its few per-material inputs once, and the P columns are formed by a few
+multiply-adds.  The per-material constants (:func:`_prepare`) and a few per-sample intermediates are passed
+through ``materialise`` / ``materialise_primal`` so that XLA does not recompute them once per Jacobian column.
+
 Static specialisation: :class:`Structure` records which lobes are present.  It is decided on the host from
 concrete values by :func:`structure_of` and is a static (hashable) argument, so switched-off lobes are
 absent from the traced computation, e.g. ``jax.jit(evaluate_bsdf, static_argnames="structure")``.
@@ -280,7 +287,8 @@ def _prepare(p, s: Structure):
         b.coat_alpha = isotropic_alpha(b.coat_alpha_t, b.coat_alpha_b)
         b.base_roughness = _base_roughness_estimate(p, b)
         b.base_albedo = _base_normal_albedo(p, s, b)
-    b.__dict__.update(materialise({k: v for k, v in b.__dict__.items() if v is not None and not isinstance(v, float)}))
+    arrays = {k: v for k, v in b.__dict__.items() if v is not None and not isinstance(v, float)}
+    b.__dict__.update(materialise(arrays))
     return b
 
 
@@ -313,7 +321,7 @@ def _base_substrate(p, s: Structure, b, wo, wi):
         f_metal = metal_fresnel(cos_d, b.f0_metal, p["specular_color"], p["specular_weight"])
         if s.thin_film:
             film = _film_conductor(cos_d, p["thin_film_ior"], p["thin_film_thickness"], b.f0_metal,
-                                       p["specular_color"], n_out)
+                                   p["specular_color"], n_out)
             f_metal = lerp(f_metal, p["specular_weight"][..., None] * film, film_w)
         f_metal = materialise_primal(f_metal)
         metal = f_metal * spec_val[..., None]

@@ -1,8 +1,13 @@
-"""Numerically safe elementary operations shared by the lobes.
+"""Numerically safe elementary operations shared by the lobes, and the derivative helpers of the BSDF.
 
 Each keeps values *and* forward/reverse derivatives finite at the edges of its domain
 (see the numerics notes in the README): the argument is replaced before the singular
 operation rather than the result afterwards, so no NaN reaches a derivative.
+
+Performance helpers (they change how derivatives are computed, not what): :func:`jvp_by_partials` (forward-mode
+derivatives of an element-wise lobe from its few per-input partials instead of a P-wide tangent through every
+primitive), :func:`materialise` and :func:`materialise_primal` (values XLA must not recompute per Jacobian
+column).  :func:`dot` avoids small reductions, which XLA CPU runs as separate, slow fusions.
 """
 
 from __future__ import annotations
@@ -66,7 +71,7 @@ def materialise(tree):
     run-time 1 is rewritten into a (fusible) multiplication.  Under vmap with a batched predicate the
     conditional becomes a select and this is a plain identity.
     """
-    leaves = jax.tree_util.tree_leaves(tree)
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.size(x) > 0]
     if not leaves:
         return tree
     probe = jnp.ravel(leaves[0])[0]

@@ -118,9 +118,9 @@ def _corners(tab, coords, dtype, offset=None):
     (A separate fancy-index per corner costs a dozen small ops each; one ``take`` of precomputed
     flat offsets keeps the traced graph, and so compile time, small.)  ``coords`` give (i0, w) for the
     trailing axes of ``tab``; ``offset`` (int array, optional) is added to the flat index, to pick one of
-    several stacked tables.  The corners are then combined by
-    nested lerps along each axis, written element-wise: a ``sum`` over the corner axis would be a separate
-    reduction fusion on XLA CPU, several times slower (and far slower in forward-mode Jacobians).
+    several stacked tables.  The corners are combined by nested lerps along each axis, written
+    element-wise: a ``sum`` over the corner axis would be a separate reduction fusion on XLA CPU, several
+    times slower (and far slower in forward-mode Jacobians).
     """
     flat = _table(tab, dtype).reshape(-1)
     nd = len(coords)
