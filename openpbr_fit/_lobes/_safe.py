@@ -58,7 +58,15 @@ def lerp(a, b, t):
     return a + (b - a) * t
 
 
-def materialise(tree):
+def _always(tree):
+    """A run-time True that the compiler cannot fold (None when tree has no non-empty array)."""
+    leaves = [x for x in jax.tree_util.tree_leaves(tree) if hasattr(x, "dtype") and jnp.size(x) > 0]
+    if not leaves:
+        return None
+    return jnp.logical_not(jnp.ravel(leaves[0])[0] > jnp.inf)
+
+
+def materialise(tree, probe=None):
     """Identity on a pytree of arrays that XLA computes into buffers of their own (not fused into consumers).
 
     XLA fuses a chain of cheap element-wise ops into every consumer, even one that reads each element many
@@ -69,13 +77,12 @@ def materialise(tree):
     taken.  Under jvp the tangents go through the same conditional (and it transposes, for reverse mode).
     ``lax.optimization_barrier`` does not do this on XLA CPU (it does not stop fusion), and a division by a
     run-time 1 is rewritten into a (fusible) multiplication.  Under vmap with a batched predicate the
-    conditional becomes a select and this is a plain identity.
+    conditional becomes a select and this is a plain identity.  ``probe``: values to take the predicate from
+    (default: ``tree``); pass unbatched values when ``tree`` is batched (e.g. jvp tangents under vmap).
     """
-    leaves = [x for x in jax.tree_util.tree_leaves(tree) if jnp.size(x) > 0]
-    if not leaves:
+    always = _always(tree if probe is None else probe)
+    if always is None:
         return tree
-    probe = jnp.ravel(leaves[0])[0]
-    always = jnp.logical_not(probe > jnp.inf)
     return jax.lax.cond(always, lambda t: t, lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
 
 
@@ -114,15 +121,33 @@ def _partials(fun, primals, live, n_out):
     return out, ((d,) if n_out == 1 else tuple(d))
 
 
-#: Also materialise the primal outputs of jvp_by_partials functions (a buffer per lobe value instead of
-#: fusing the lobe into its consumers, which recomputes its per-sample scalar parts for every colour channel).
+#: Evaluate the value of jvp_by_partials functions in a branch of its own (:func:`isolated`): a buffer per lobe
+#: value instead of fusing the lobe into its consumers (which recomputes its per-sample scalar parts for every
+#: colour channel and duplicates its sqrt / sin / cos into several fusions).  About 2.5x faster evaluation of
+#: the full opaque model on XLA CPU (float32 and float64).
 MATERIALISE_OUTPUTS = True
+
+
+def isolated(fun, *args):
+    """fun(*args), computed inside an always-taken conditional branch (see :func:`materialise`).
+
+    The branch is compiled as a computation of its own: its outputs are buffers (not fused into consumers,
+    nor recomputed per Jacobian column), and XLA fuses its inside in isolation -- for a lobe of a few
+    hundred element-wise ops this avoids duplicating its expensive ops (sqrt, sin, cos) into the several
+    fusions that its values would otherwise be split into together with the rest of the model.
+    """
+    always = _always(args)
+    if always is None:
+        return fun(*args)
+    shapes = jax.eval_shape(fun, *args)
+    zeros = lambda a: jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), shapes)  # noqa: E731
+    return jax.lax.cond(always, lambda a: fun(*a), zeros, args)
 
 
 def _materialised(fun):
     @functools.wraps(fun)
     def inner(*args):
-        return materialise(fun(*args))
+        return isolated(fun, *args)
     return inner
 
 
@@ -143,8 +168,10 @@ def jvp_by_partials(arg_kinds: str, out_kinds: str = "s"):
     Jacobian.  Here the rule computes d out / d arg_i once for each of the few inputs that have a tangent
     (a jvp batched over those inputs only, not over P) and forms the tangent as sum_i partial_i * t_i: a
     handful of multiply-adds per Jacobian column.  It is the same linear map as the plain jvp, up to
-    rounding; reverse mode transposes it as usual.  The primal value, the partials and the incoming
-    tangents are materialised (see :func:`materialise`) so that XLA does not recompute them per column.
+    rounding; reverse mode transposes it as usual.  The value and the partials are computed in a branch of
+    their own (:func:`isolated`) and the incoming tangents are materialised (:func:`materialise`), so that XLA
+    does not recompute them per column.  Not a win when P is smaller than the number of live inputs (a single
+    jvp costs up to that many times more), which the fitter's Jacobians never are.
     """
     from jax.custom_derivatives import SymbolicZero
 
@@ -166,11 +193,11 @@ def jvp_by_partials(arg_kinds: str, out_kinds: str = "s"):
                 outs = (out,) if n_out == 1 else tuple(out)
                 zero = tuple(jnp.zeros_like(o) for o in outs)
                 return out, (zero[0] if n_out == 1 else zero)
-            out, partials = _partials(fun, primals, live, n_out)
+            # Value and partials computed in a branch of their own (see `isolated`), as whole stacks (sliced
+            # per input only afterwards: XLA would otherwise duplicate the computation into every slice).
+            out, partials = isolated(lambda *a: _partials(fun, a, live, n_out), *primals)
             outs = (out,) if n_out == 1 else tuple(out)
-            # Materialised as whole stacks (before slicing them per input: XLA would otherwise duplicate the
-            # fused computation of the stack into every slice).
-            outs, partials, ts = materialise((outs, partials, [tangents[i] for i in live]))
+            ts = materialise([tangents[i] for i in live], probe=outs)
             acc = [None] * n_out
             for j, (i, t0) in enumerate(zip(live, ts)):
                 for k in range(n_out):
