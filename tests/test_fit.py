@@ -103,6 +103,23 @@ def test_metal_is_recovered(tmp_path_factory, scene):
     _check_recovered(r, {k: v for k, v in GOLD.items() if k != "base_metalness"})
 
 
+def test_glossy_gold_from_the_independent_renderer(tmp_path):
+    """tests/data/captures/gold: Adobe's openpbr-bsdf render of a gold sphere at roughness 0.02 (96x96, 12
+    lights).  Its highlights are a few pixels; elsewhere the values are ~0 and a spurious grazing lobe of ours
+    (the compensation lobe's table ratio at low roughness) once made a dark, broad metal the better fit."""
+    from pathlib import Path
+
+    folder = Path(__file__).parent / "data" / "captures" / "gold"
+    truth = opf.Material.load(folder / "ground_truth.json").parameters
+    r = opf.fit(folder)
+    assert r.candidate.label == "metal"
+    obs = np.asarray(r.samples.observed)
+    image_rmse = float(np.sqrt(np.sum((r.predicted - obs) ** 2) / np.sum(obs ** 2)))
+    assert image_rmse <= 0.02
+    assert abs(r.parameters["specular_roughness"] - truth["specular_roughness"]) <= 0.005
+    assert np.max(np.abs(np.subtract(r.parameters["base_color"], truth["base_color"]))) <= 0.05
+
+
 def test_structure_search_picks_dielectric_for_plastic(plastic, plastic_fit):
     r = opf.fit(plastic)
     assert r.candidate.label == "dielectric"

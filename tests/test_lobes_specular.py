@@ -221,6 +221,25 @@ def test_white_furnace_metal():
     assert abs(e - 1.0) < 1e-2
 
 
+def test_compensation_fades_out_at_low_roughness():
+    """Below roughness 0.03 the compensation lobe is 0 (at grazing pairs its table ratio would saturate the clamp,
+    1/pi, where the true lobe is ~0); it fades in continuously and is untouched from 0.05 on."""
+    wo = jnp.asarray(_unit([0.99, 0.0, 0.029]))
+    wi = jnp.asarray(_unit([-0.99, 0.1, 0.0043]))
+    white = jnp.ones(3)
+    vals = []
+    for r in (0.0, 0.01, 0.02, 0.029, 0.035, 0.04, 0.045, 0.05, 0.06):
+        at, _ = M.alpha_from_roughness(r, 0.0)
+        vals.append(float(A.ggx_ms_compensation(wo, wi, at, white)[0]))
+    assert vals[:4] == [0.0] * 4
+    assert all(0.0 < v for v in vals[4:])
+    assert all(b >= a for a, b in zip(vals[3:-1], vals[4:]))  # monotone fade-in at this pair
+    fade = [float(A.ms_fade(r)) for r in (0.03, 0.04, 0.05, 0.2)]
+    assert fade == [0.0, 0.5, 1.0, 1.0]
+    d = jax.grad(lambda r: A.ms_fade(r))
+    assert float(d(0.03001)) < 0.5 and float(d(0.04999)) < 0.5 and float(d(0.04)) > 50.0  # C1 at both ends
+
+
 # ------------------------------------------------------------------------------------------------ numerics
 
 

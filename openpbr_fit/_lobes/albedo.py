@@ -15,8 +15,9 @@ _lobes.h, "MetalMicrofacetMultipleScatteringLobe"): a Kulla & Conty 2017 compens
 with scale = F_avg^2 for a metal (F_avg = hemispherical average of the F82-tint Fresnel; Adobe's comment: the colour
 is squared for the minimum of one extra absorption event), times specular_weight (and base_metalness in the
 aggregate).  The min(., 1/mu_i) clamp is Adobe's.  With F = 1 it integrates to exactly Ec(mu_o), so
-E + E_ms = 1 (white furnace).  Adobe switches the lobe off below roughness 0.04; we keep it (it is < 1e-3 there)
-so the BSDF stays continuous in roughness.  Adobe uses the isotropic alpha = roughness^2 (before anisotropy).
+E + E_ms = 1 (white furnace).  Below roughness 0.05 the lobe fades out (``ms_fade``; Adobe switches it off below
+0.04), where it carries < 5e-5 of the energy and its table ratio is unreliable at grazing angles.  Adobe uses
+the isotropic alpha = roughness^2 (before anisotropy).
 
 Dielectric specular.  Adobe adds *no* compensation lobe to the opaque dielectric specular reflection: the diffuse
 lobe under it is scaled by the Kulla-Conty-style factor (1 - E_R(mu_o)) (1 - E_R(mu_i)) / (1 - E_R_avg) where
@@ -292,7 +293,27 @@ def ggx_energy_compensation(mu_o, mu_i, alpha):
     ec_i = ggx_energy_complement(mu_i, alpha)
     ec_avg = ggx_average_energy_complement(alpha)
     mu_i = jnp.asarray(mu_i)
-    return jnp.where(jnp.asarray(mu_o) > 0.0, _kc_value(ec_o, ec_i, ec_avg, mu_i), 0.0)
+    fade = ms_fade(_r_of_alpha(jnp.asarray(alpha)))
+    return jnp.where(jnp.asarray(mu_o) > 0.0, fade * _kc_value(ec_o, ec_i, ec_avg, mu_i), 0.0)
+
+
+#: Roughness range over which the compensation lobe fades in (C1 smoothstep, 0 below, 1 above).
+MS_FADE_ROUGHNESS = (0.03, 0.05)
+
+
+def ms_fade(roughness):
+    """Fade-in factor of the compensation lobe with roughness (see :data:`MS_FADE_ROUGHNESS`).
+
+    Below roughness ~0.05 the lobe carries under 5e-5 of the energy (1 - E_avg), but the ratio
+    Ec(mu_o) Ec(mu_i) / Ec_avg divides two table interpolations by a tiny average: at grazing pairs the
+    64-node mu axis overestimates Ec (it falls from 1 at mu = 0 within mu ~ alpha, far below one cell), and
+    the lobe saturates at its clamp, 1/pi, where the true lobe is ~0.  A gold sphere at roughness 0.02 then
+    glows at the silhouette.  Adobe's openpbr-bsdf switches the lobe off below roughness 0.04; the fade does
+    the same while keeping the BSDF and its derivatives continuous in roughness.
+    """
+    lo, hi = MS_FADE_ROUGHNESS
+    t = jnp.clip((roughness - lo) / (hi - lo), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
 
 
 @jvp_by_partials("nnsc", "c")
