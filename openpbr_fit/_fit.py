@@ -141,14 +141,20 @@ class _SampleView:
 def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rtol: float, atol: float):
     """One solve of at most ``budget`` steps (a traced integer: ``lm`` only; the others run to
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
-    (u, cost, converged, steps, JᵀJ at u or None, final damping)."""
+    (u, cost, optimistix result code (0: successful), steps, JᵀJ at u or None, final damping)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype))
-    ok = sol.result == optx.RESULTS.successful
+    code = sol.result._value
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
-        return sol.value, sol.stats["cost"], ok, sol.stats["num_steps"], sol.stats["jtj"], sol.stats["lambda"]
+        return sol.value, sol.stats["cost"], code, sol.stats["num_steps"], sol.stats["jtj"], sol.stats["lambda"]
     r = problem(sol.value)
-    return sol.value, 0.5 * jnp.sum(r * r), ok, sol.stats["num_steps"], None, damping
+    return sol.value, 0.5 * jnp.sum(r * r), code, sol.stats["num_steps"], None, damping
+
+
+def _stop_reason(code: int) -> str:
+    """optimistix's message for a result code, first sentence only ('' for success)."""
+    msg = optx.RESULTS._index_to_message[int(code)]
+    return msg.split(". ")[0].split("\n")[0].rstrip(".")
 
 
 def _layer_starts(layer: str):
@@ -208,7 +214,8 @@ with a progress line after each."""
 def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: int, rtol: float, atol: float,
                      dtype, label: Optional[str], say: Callable[[str], None], damping: float = 1e-3,
                      cancelled: Callable[[], bool] = lambda: False):
-    """Up to ``steps`` solver steps from u0; returns (u, cost, converged, steps, JᵀJ or None, damping).
+    """Up to ``steps`` solver steps from u0; returns (u, cost, converged, steps, JᵀJ or None, damping, why)
+    (why: '' or the reason the solver stopped unconverged, for the stock solvers).
 
     ``lm`` runs in pieces of :data:`PROGRESS_STEPS` steps (one compiled function: the budget and the
     damping are traced) and reports each piece through ``say`` when ``label`` is given; converged
@@ -216,9 +223,9 @@ def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: 
     is asked between pieces: when it says so the solve ends there, unconverged.
     """
     if solver != "lm":
-        u, cost, ok, n, jtj, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype), solver,
-                                      max_steps, rtol, atol)
-        return u, float(cost), bool(ok), int(n), jtj, damping
+        u, cost, code, n, jtj, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype),
+                                        solver, max_steps, rtol, atol)
+        return u, float(cost), int(code) == 0, int(n), jtj, damping, _stop_reason(code)
     done, u, t0 = 0, u0, time.perf_counter()
     while True:
         budget = min(PROGRESS_STEPS if label else steps, steps - done)
@@ -227,7 +234,9 @@ def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: 
         done, cost, damping = done + int(n), float(cost), float(lam)
         finished = int(n) < budget
         if finished or done >= steps or not math.isfinite(cost) or cancelled():
-            return u, cost, finished and math.isfinite(cost), done, jtj, damping
+            ok = finished and math.isfinite(cost)
+            why = "" if ok else ("non-finite cost" if not math.isfinite(cost) else "")
+            return u, cost, ok, done, jtj, damping, why
         say(f"  {label}: step {done}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
 
 
@@ -254,6 +263,8 @@ class Candidate:
     converged: bool
     iterations: int
     seconds: float
+    stop_reason: str = ""
+    """Why the solver stopped unconverged, where it says (stock optimistix solvers), else ''."""
 
     @property
     def label(self) -> str:
@@ -592,15 +603,15 @@ def fit(
                 kept = []
                 for run, part, problem, v in runs[:max(2, len(runs) // 4)]:
                     if not run[2]:
-                        u, cost, ok, n, jtj, lam = run
+                        u, cost, ok, n, jtj, lam, _ = run
                         more = _solve_in_chunks(problem, u, 2 * SCREEN_STEPS, solver, max_steps, tol_r, tol_a, jdt,
                                                 None, say, lam, cancelled)
                         run = more[:3] + (n + more[3],) + more[4:]
                     kept.append((run, part, problem, v))
                 runs = sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
-            (u, cost, ok, steps, jtj, lam), part, problem, v_start = runs[0]
+            (u, cost, ok, steps, jtj, lam, why), part, problem, v_start = runs[0]
             if screen and not ok and not cancelled():  # the best screened start goes on to convergence
-                u, cost, ok, more, jtj, lam = _solve_in_chunks(problem, u, max_steps - steps, solver, max_steps,
+                u, cost, ok, more, jtj, lam, why = _solve_in_chunks(problem, u, max_steps - steps, solver, max_steps,
                                                                tol_r, tol_a, jdt, label, say, lam, cancelled)
                 steps += more
             if 2.0 * cost / m_data <= variance_floor and not final and round_over is not None:
@@ -609,7 +620,7 @@ def fit(
             # the residual variance is floored at the dtype's rounding level: below it, a better fit only
             # fits rounding noise and must not buy a layer
             bic = m_data * math.log(max(2.0 * cost / m_data, variance_floor)) + k * math.log(m_data)
-            cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0)
+            cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0, why)
             if final:
                 fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
                                    start=v_start)
@@ -795,7 +806,9 @@ def fit(
                     {k2: x for k2, x in values.items() if PARAMETERS[k2].type != "color3"}):
                 undetermined.setdefault(n, "not observable in reflection-only data; left at its given value")
         if not best.converged:
-            warnings_out.append(f"the solver did not meet its tolerance within {max_steps} steps")
+            warnings_out.append(f"the {solver} solver stopped before meeting its tolerance: {best.stop_reason}"
+                                if best.stop_reason else
+                                f"the solver did not meet its tolerance within {max_steps} steps")
         for name in undetermined:
             if name in part.free:
                 warnings_out.append(f"{name} is undetermined by these data")

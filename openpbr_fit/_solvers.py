@@ -26,6 +26,7 @@ from typing import Any, Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
@@ -169,6 +170,11 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                         "jtj": state.jtj}
 
 
+_RANK_SAFE = lx.AutoLinearSolver(well_posed=False)
+"""Linear solver of the stock Gauss-Newton and Dogleg steps: SVD least squares (the default QR needs full
+rank, and a saturated sigmoid's column of J is exactly 0 in float32: the step is then non-finite)."""
+
+
 def make_solver(name: str = "lm", rtol: float = 1e-6, atol: float = 1e-8):
     """A solver by name: ``lm`` (:class:`NormalLevenbergMarquardt`), ``optx-lm``, ``gauss-newton``,
     ``dogleg`` (least squares) or ``bfgs`` (a minimiser of ½‖r‖²; :func:`solve` wraps it)."""
@@ -177,9 +183,9 @@ def make_solver(name: str = "lm", rtol: float = 1e-6, atol: float = 1e-8):
     if name == "optx-lm":
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     if name == "gauss-newton":
-        return optx.GaussNewton(rtol=rtol, atol=atol)
+        return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=_RANK_SAFE)
     if name == "dogleg":
-        return optx.Dogleg(rtol=rtol, atol=atol)
+        return optx.Dogleg(rtol=rtol, atol=atol, linear_solver=_RANK_SAFE)
     if name == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
     raise ValueError(f"unknown solver {name!r}; allowed: {', '.join(SOLVERS)}")

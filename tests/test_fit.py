@@ -198,3 +198,14 @@ def test_frozen_colour_is_kept_exactly(plastic, plastic_fit):
     r = opf.fit(plastic, structure="dielectric", freeze={"specular_color": (1.0, 1.0, 1.0)}, multistart=False)
     assert r.parameters["specular_color"] == (1.0, 1.0, 1.0) and "specular_color" not in r.free
     assert r.parameters["fuzz_color"] == (1.0, 1.0, 1.0)  # an absent layer's inputs are left as given
+
+
+def test_stock_gauss_newton_runs_finite_and_says_why_it_stopped(plastic):
+    """The stock solvers' steps use an SVD least-squares solve: a column of J that a saturated sigmoid zeroes
+    no longer makes the step non-finite.  A stop short of the tolerance is reported with optimistix's reason."""
+    r = opf.fit(plastic, solver="gauss-newton", structure="dielectric", max_steps=3, multistart=False)
+    assert not r.converged
+    assert np.isfinite(r.metrics["relative_rmse"])
+    assert any("gauss-newton solver stopped" in w and "maximum number of steps" in w for w in r.warnings), r.warnings
+    d = opf.fit(plastic, solver="dogleg", structure="dielectric", max_steps=60, multistart=False)
+    assert np.isfinite(d.metrics["relative_rmse"]) and d.metrics["relative_rmse"] < 0.05
