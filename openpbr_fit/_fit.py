@@ -20,7 +20,9 @@ warm-started from the current best fit, while the Bayesian information criterion
     BIC = m * log(max(2 * cost / m, s_min^2)) + k * log(m)   (m residuals, k free parameters,
                                                               cost = ½‖r‖²)
 
-decreases by more than ``BIC_MARGIN``.  ``s_min = max(16 eps, SIGNIFICANCE)`` (eps of the dtype):
+decreases by more than ``BIC_MARGIN`` and the cost by more than ``LAYER_MIN_GAIN`` (the first round
+extends both bases unless one is ``BASE_RATIO`` times worse; a candidate that a round has not started
+when another reaches the floor below is skipped).  ``s_min = max(16 eps, SIGNIFICANCE)`` (eps of the dtype):
 a fit already below it is not improved by more structure, so the search stops there.  Every
 candidate and its score is recorded.  A layer whose weight ends on 0 is removed from the chosen
 structure (its inputs are then disabled).  Where the problem has known local minima the
@@ -83,9 +85,20 @@ SIGNIFICANCE = 1e-3
 variance is floored at ``SIGNIFICANCE²`` (and at the dtype's rounding level), so differences between
 renderers or tabulated lobes of this size never buy a layer, and the layer search stops as soon as
 a structure fits this well."""
+BASE_RATIO = 10.0
+"""The first layer round extends both bases unless one's cost is more than this factor above the other's."""
+LAYER_MIN_GAIN = 0.02
+"""A layer is added only when it lowers the cost by at least this fraction (besides the BIC), and a
+layer of the chosen structure whose weight can be set to 0 at less than this rise in cost is
+removed.  Fitting noise with a few more parameters gains ~k/m of the cost; a layer that the data
+need gains orders of magnitude more.  Without it, 1 % noise gave metals a film, a coat or
+anisotropy (experiments/recovery.py)."""
 SEARCH_SAMPLES = 6000
 """Structure search and multi-start run on a fixed random subset of at most this many samples; the
 chosen structure is then refined on all samples from the search's result (coarse to fine)."""
+REFINE_BELOW = 1e-5
+"""The search's subset fit is not refined on all samples when it already reaches this relative RMSE on
+all of them (noise-free data fitted exactly: more samples cannot move it by anything that matters)."""
 SCREEN_STEPS = 8
 """Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
 twice as many more, and only the lowest-cost one goes on to convergence (successive halving)."""
@@ -556,6 +569,10 @@ def fit(
             key = (base, tuple(sorted(layers)))
             if key in seen and not final:
                 return seen[key]
+            if not final and round_over is not None and round_over.is_set():
+                # another candidate of this round already fits below the floor: not even compiled
+                say(f"{'+'.join((base,) + tuple(layers)):40s} skipped: a candidate of this round reached the floor")
+                return None
             t0 = time.perf_counter()
             values0 = _layer_values(base, layers, warm, est, from_data=from_data and colours_from_data)
             for k, x in freeze.items():
@@ -662,7 +679,10 @@ def fit(
             best = bases[1] if bases[1].bic < bases[0].bic - BIC_MARGIN and not below[0] else bases[0]
             # the first layer round extends both bases (a metal under a thin film or coat can look less
             # like a bare metal than like a dielectric); later rounds extend the best structure only
-            parents = bases
+            parents = sorted(bases, key=lambda c: c.bic)  # the better base's extensions are queued first
+            # ... and the worse base is extended only when it is not far off (a metal under a film can
+            # look like a dielectric, but a base BASE_RATIO times worse than the other is not that)
+            parents = [c for c in parents if c.cost <= BASE_RATIO * parents[0].cost or c is parents[0]]
             while 2.0 * best.cost / arrays_search["observed"].size > variance_floor:
                 round_over = threading.Event()
                 jobs = []
@@ -673,6 +693,10 @@ def fit(
                 trials = list(pool.map(
                     lambda job: run_candidate(job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
                                               _layer_starts(job[1]) if multistart else [{}]), jobs))
+                trials = [c for c in trials if c is not None]  # None: skipped once the round was over
+                # a layer must also lower the cost by LAYER_MIN_GAIN: with noise, a warm-started layer's
+                # longer solve alone can buy the BIC's margin
+                trials = [c for c in trials if c.cost < best.cost * (1.0 - LAYER_MIN_GAIN)]
                 challenger = min(trials, key=lambda c: c.bic) if trials else None
                 if challenger is None or challenger.bic >= best.bic - BIC_MARGIN:
                     break
@@ -692,6 +716,12 @@ def fit(
         # refine the chosen structure on every sample, from the search's values -- unless the subset
         # fit is already at the dtype's rounding level (more samples cannot change what it found)
         refined = coarse and 2.0 * best.cost / m_search > (16.0 * float(jnp.finfo(jdt).eps)) ** 2
+        if refined:  # ... or unless its values already fit every sample to REFINE_BELOW (noise-free data)
+            f0 = fitted[key]
+            full = _Problem(f0["part"], f0["structure"], **arrays)
+            r_full = (np.asarray(_prediction(full, _as_dtype_values(values_of(key), jdt)), dtype=float)
+                      - obs) * np.asarray(arrays["weight"], dtype=float)
+            refined = not float(np.mean(r_full ** 2)) <= REFINE_BELOW ** 2
         if refined:
             search_cost = best
             best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays, final=True,
@@ -736,7 +766,7 @@ def fit(
             trial = dict(values)
             trial[w] = 0.0
             c = cost_of(trial)
-            if c <= max(cost_now * (1.0 + 1e-4) + 1e-12, floor_cost):
+            if c <= max(cost_now * (1.0 + LAYER_MIN_GAIN), floor_cost):
                 values, cost_now = trial, c
         dropped_layers = tuple(l for l in best.layers if float(values[LAYER_WEIGHT[l]]) == 0.0)
         if dropped_layers:
