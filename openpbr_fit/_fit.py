@@ -817,7 +817,7 @@ def fit(
                 corr = np.where(denom > 0, cov_x / denom, 0.0)
             pairs = [(labels[a], labels[b], float(corr[a, b])) for a in range(k) for b in range(a + 1, k)
                      if labels[a].split("[")[0] != labels[b].split("[")[0]]
-            correlations = sorted(pairs, key=lambda t: -abs(t[2]))[:5]
+            correlations = sorted(pairs, key=lambda t: -abs(t[2]))  # the top 5 are kept below
             jtj = jtj_x
             col_norm = np.sqrt(np.diag(jtj))
             i = 0
@@ -826,9 +826,12 @@ def fit(
                 lo, hi = PARAMETERS[name].range
                 width = (hi - lo) if math.isfinite(hi) else max(1.0, abs(float(np.max(values[name]))))
                 sdv = np.atleast_1d(std[name])
+                flat = np.all(col_norm[i:i + c] < 1e-9 * (1.0 + col_norm.max())) or np.any(sdv > 0.5 * width)
                 if name in at_bound:
                     std[name] = None  # one-sided: the value sits on its bound
-                elif np.all(col_norm[i:i + c] < 1e-9 * (1.0 + col_norm.max())) or np.any(sdv > 0.5 * width):
+                    if flat:  # ... and moving it off the bound would barely change the images
+                        undetermined[name] = "on its bound, where the data barely constrain it"
+                elif flat:
                     undetermined[name] = "the data barely constrain it (standard error spans its range)"
                 i += c
         for n in NUMERIC_PARAMETERS:
@@ -839,8 +842,19 @@ def fit(
             warnings_out.append(f"the {solver} solver stopped before meeting its tolerance: {best.stop_reason}"
                                 if best.stop_reason else
                                 f"the solver did not meet its tolerance within {max_steps} steps")
+        # the inputs of a layer removed above are disabled now: they are no longer fitted values (they
+        # keep the candidate's start, which renders the same) and are reported as disabled, not free
+        off = disabled({k2: x for k2, x in values.items() if PARAMETERS[k2].type != "color3"})
+        free_out = tuple(n for n in part.free if n not in off)
+        for name in set(part.free) - set(free_out):
+            values[name] = start[name]
+            std.pop(name, None)
+            undetermined.pop(name, None)
+        # (pairs with a parameter on its bound left out too: its uncertainty is one-sided)
+        correlations = [c for c in correlations
+                        if not {c[0].split("[")[0], c[1].split("[")[0]} & (off | at_bound)][:5]
         for name in undetermined:
-            if name in part.free:
+            if name in free_out:
                 warnings_out.append(f"{name} is undetermined by these data")
 
         material = Material(values, name="fitted")
@@ -848,10 +862,9 @@ def fit(
 
     metrics, per_image = _metrics(samples, obs, pred)
     wall = time.perf_counter() - t_start
-    off = disabled({k2: x for k2, x in values.items() if PARAMETERS[k2].type != "color3"})
     result = FitResult(
         material=material, structure=structure_of(values), candidate=best, candidates=list(seen.values()),
-        free=part.free, frozen=f["frozen_why"], disabled=tuple(sorted(off)), undetermined=undetermined,
+        free=free_out, frozen=f["frozen_why"], disabled=tuple(sorted(off)), undetermined=undetermined,
         std_errors=std, correlations=correlations, metrics=metrics, per_image=per_image,
         samples_used=len(samples), samples_dropped=samples.dropped.as_dict(), solver=solver,
         iterations=best.iterations, converged=best.converged, wall_time=wall, compile_time=_union(compile_spans),

@@ -39,3 +39,12 @@ def test_search_picks_the_true_structure(name):
     labels = [c.label for c in r.candidates]
     assert r.candidate.label == true_structure(truth), labels
     assert r.metrics["relative_rmse"] <= NOISY.get(name, 2e-4)
+    # a layer the search tried and removed leaves no fitted inputs behind: they are disabled, not free
+    assert not set(r.free) & set(r.disabled), set(r.free) & set(r.disabled)
+    assert not set(r.std_errors) & set(r.disabled)
+    for a, b, _ in r.correlations:
+        assert a.split("[")[0] not in r.disabled and b.split("[")[0] not in r.disabled
+    if truth.get("coat_weight", 0.0) == 1.0 and truth.get("coat_ior") == truth.get("specular_ior", 1.5):
+        # the base's specular lobe under a coat of the same IOR reflects nothing: its roughness, on a bound
+        # or not, must be reported as undetermined rather than as a fitted value
+        assert "specular_roughness" in r.undetermined
