@@ -177,8 +177,13 @@ def _layer_starts(layer: str):
     starts = LAYER_STARTS.get(layer, [{}])
     if isinstance(starts, str):
         return starts
-    return list(starts) + ([dict(x, _fresh=True) for x in starts] if layer in ("coat", "fuzz") else [])
+    if layer not in ("coat", "fuzz"):
+        return list(starts)
+    return list(starts) + [dict(x, _fresh=True, specular_roughness=r) for x in starts for r in FRESH_ROUGHNESS]
 
+
+FRESH_ROUGHNESS = (0.25, 0.8)
+"""specular_roughness of the fresh (from the data) starts of a coat or fuzz candidate."""
 
 FILM_GRID_IOR = (1.3, 1.6, 2.0, 2.5)
 FILM_GRID_THICKNESS = tuple(float(t) for t in np.linspace(0.05, 1.0, 48))
@@ -820,19 +825,26 @@ def fit(
             correlations = sorted(pairs, key=lambda t: -abs(t[2]))  # the top 5 are kept below
             jtj = jtj_x
             col_norm = np.sqrt(np.diag(jtj))
+            judge = math.sqrt(max(s2, SIGNIFICANCE ** 2) / s2) if s2 > 0 else math.inf
             i = 0
             for name in part.free:
                 c = PARAMETERS[name].channels
                 lo, hi = PARAMETERS[name].range
                 width = (hi - lo) if math.isfinite(hi) else max(1.0, abs(float(np.max(values[name]))))
-                sdv = np.atleast_1d(std[name])
-                flat = np.all(col_norm[i:i + c] < 1e-9 * (1.0 + col_norm.max())) or np.any(sdv > 0.5 * width)
+                # judged at no less than the SIGNIFICANCE level of residual: on noise-free data every
+                # parameter has a tiny standard error, also one that moves the images by < 0.1 % over its range
+                sdv = np.atleast_1d(std[name]) * judge
+                # linear screen: moving it by half its range changes the relative residual by < SIGNIFICANCE
+                # (RMS); the pseudo-inverse above gives a direction it cannot resolve zero variance instead
+                weak = np.all(col_norm[i:i + c] * 0.5 * width / math.sqrt(m) < SIGNIFICANCE)
+                flat = np.any(sdv > 0.5 * width) or (weak and _flat_over_range(name, values, cost_of, cost_now, m))
                 if name in at_bound:
                     std[name] = None  # one-sided: the value sits on its bound
                     if flat:  # ... and moving it off the bound would barely change the images
                         undetermined[name] = "on its bound, where the data barely constrain it"
                 elif flat:
-                    undetermined[name] = "the data barely constrain it (standard error spans its range)"
+                    undetermined[name] = ("the data barely constrain it (its standard error spans its range, "
+                                          "or its whole range changes the images by under 0.1 %)")
                 i += c
         for n in NUMERIC_PARAMETERS:
             if n.startswith(UNOBSERVABLE_PREFIXES) and n in f["frozen_why"] and n not in disabled(
@@ -872,6 +884,21 @@ def fit(
     )
     material.fit = result.fit_section()
     return result
+
+
+def _flat_over_range(name: str, values: Mapping[str, Any], cost_of, cost_now: float, m: int) -> bool:
+    """Whether setting ``name`` to each of its range's ends and middle (all channels at once; the
+    normalised range where the range is open) changes the relative residual by less than
+    SIGNIFICANCE (RMS over the m residuals): the data then cannot tell its values apart."""
+    spec = PARAMETERS[name]
+    lo, hi = spec.range if math.isfinite(spec.range[1]) else spec.norm
+    lo = max(lo, spec.range[0])
+    for x in (lo, 0.5 * (lo + hi), hi):
+        trial = dict(values)
+        trial[name] = (x,) * 3 if spec.type == "color3" else x
+        if math.sqrt(max(2.0 * (cost_of(trial) - cost_now), 0.0) / m) >= SIGNIFICANCE:
+            return False
+    return True
 
 
 def _union(spans: Sequence[Tuple[float, float]]) -> float:
