@@ -48,3 +48,16 @@ def test_search_picks_the_true_structure(name):
         # the base's specular lobe under a coat of the same IOR reflects nothing: its roughness, on a bound
         # or not, must be reported as undetermined rather than as a fitted value
         assert "specular_roughness" in r.undetermined
+
+
+def test_noisy_metal_gains_no_layer(tmp_path):
+    """The copper example with 1 % noise, rendered like data_synthetic/metal.  Each layer candidate lowers
+    the cost only by fitting noise (and by its longer warm-started solve): without LAYER_MIN_GAIN the search
+    took a thin film for structure (cost 0.02129 against the bare metal's 0.02136)."""
+    examples = Path(__file__).parent / "data" / "openpbr_spec" / "examples"
+    copper = opf.Material.load(examples / "open_pbr_copper.mtlx")
+    cap = opf.write_capture(tmp_path / "copper", copper, DATA / "metal", noise=0.01, seed=1)
+    r = opf.fit(cap)
+    labels = [c.label for c in r.candidates]
+    assert r.candidate.label == "metal", labels
+    assert any("+thin_film" in l for l in labels)  # the layers were tried, and refused
