@@ -19,7 +19,8 @@ fit added; and whatever else the truth sets to a non-default value.  Tolerances:
 [0, 1] (weights, colours, roughness) within 0.01 absolute (0.03 with noise); IORs and the thin film's
 thickness within 2 % relative; emission compared as the emitted radiance luminance x colour, within
 2 % relative per channel.  A material is *recovered* when its structure is right and every compared
-parameter is within tolerance.
+parameter is within tolerance; a compared parameter that the fit reports as undetermined (``fit.undetermined``:
+the capture cannot tell its values apart) is shown but not held against it, and counted.
 
 Writes DIR/recovery.md, DIR/recovery.csv and the README section ``recovery`` (not with ``--limit`` or
 ``--quick``; ``--quick``: 2 materials, clean only, 32 px, DIR/recovery_quick.md/.csv).
@@ -205,9 +206,13 @@ def evaluate(name: str, noise: float, truth: Dict[str, Any], run: Dict[str, Any]
     chosen = fit["structure"]
     names = compared(truth, fitted)
     details, bad, worst, worst_err = [], [], "", -1.0
+    undetermined = set(fit.get("undetermined", {}))
     for n in names:
         f, t = value_of(fitted, n), value_of(truth, n)
         e = error_of(n, f, t)
+        if n in undetermined:  # reported as not determined by the capture: not held against the fit
+            details.append(f"{n} {_fmt(f)} / {_fmt(t)} (undetermined)")
+            continue
         within = e <= tolerance(n, noisy)
         details.append(f"{n} {_fmt(f)} / {_fmt(t)}" + ("" if within else " ✗"))
         if not within:
@@ -254,12 +259,14 @@ def summary(rows: List[Dict[str, Any]]) -> str:
             for n in filter(None, (x.strip() for x in r["out_of_tolerance"].split(","))):
                 counts[n] = counts.get(n, 0) + 1
         often = ", ".join(f"{n} ({c})" for n, c in sorted(counts.items(), key=lambda t: -t[1])[:6])
+        n_undet = sum(r["parameters"].count("(undetermined)") for r in sel)
         lines.append(
             f"* {label}: {sum(r['recovered'] for r in sel)} of {len(sel)} materials recovered (structure right and "
             f"every compared parameter within tolerance: weights/colours/roughness {tol}, IORs, thickness and "
             f"emission 2 %); structure right for {sum(r['structure_ok'] for r in sel)} of {len(sel)}; "
             f"converged {sum(r['converged'] for r in sel)} of {len(sel)}"
-            + (f"; most often out of tolerance: {often}" if often else "") + ".")
+            + (f"; most often out of tolerance: {often}" if often else "")
+            + f"; compared parameters reported undetermined (not counted): {n_undet}.")
     walls = np.array([r["wall_s"] for r in rows])
     lines.append(f"* wall time per fit (fresh process, shared compilation cache): median {np.median(walls):.1f} s, "
                  f"max {walls.max():.1f} s, total {walls.sum():.0f} s for {len(rows)} fits.")
