@@ -713,7 +713,11 @@ def fit(
             if base not in ("dielectric", "metal") or any(l not in LAYERS for l in layers):
                 raise ValueError(f"structure {structure!r}: expected 'dielectric' or 'metal' followed by "
                                  f"'+layer' from {', '.join(LAYERS)}")
-            best = run_candidate(base, layers, start, rough_starts, from_data=True)
+            starts = rough_starts
+            for layer in layers if multistart else ():  # the layers' own known minima (not the film's grid)
+                if isinstance(LAYER_STARTS.get(layer), list):
+                    starts = [dict(a, **c) for a in starts for c in LAYER_STARTS[layer]]
+            best = run_candidate(base, layers, start, starts, from_data=True)
 
         pool.shutdown()
         key = (best.base, tuple(sorted(best.layers)))
