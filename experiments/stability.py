@@ -218,8 +218,9 @@ CASES: List[Case] = [
     Case("film_0", "thin film weight 1, thickness 0",
          {"base_color": (0.4, 0.3, 0.2), "specular_roughness": 0.3, "thin_film_weight": 1.0,
           "thin_film_thickness": 0.0, "thin_film_ior": 2.0}, "dielectric+thin_film",
-         remedy="a film of thickness 0 has no effect, so its weight and IOR are arbitrary (a fit that ends with "
-                "the weight on 0 is the same material); " + _BOUND + "; " + _UNDET),
+         remedy="a film of thickness 0 has no effect, so its weight and IOR are arbitrary: a fit that can set "
+                "the weight to 0 at no cost removes the layer, and its thickness and IOR are then reported as "
+                "disabled (the same material); " + _BOUND + "; " + _UNDET),
     Case("film_3um", "thin film weight 1, thickness 3 um",
          {"base_color": (0.4, 0.3, 0.2), "specular_roughness": 0.3, "thin_film_weight": 1.0,
           "thin_film_thickness": 3.0, "thin_film_ior": 2.0}, "dielectric+thin_film",
@@ -327,7 +328,9 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
     with jax.enable_x64(dtype == "float64"):
         jdt = jnp.float64 if dtype == "float64" else jnp.float32
         problem, starts, free, structure = _setup(samples, case, jdt)
-        if tuple(result.free) != tuple(free):
+        # a layer the fit removed (its weight set to 0 at no cost) leaves its inputs disabled, not free
+        dropped = [k for k in free if k not in result.free]
+        if set(result.free) - set(free) or not set(dropped) <= set(result.disabled):
             raise RuntimeError(f"{case.name}: the fit's free parameters {result.free} differ from the set-up's {free}")
         # BSDF at the truth, with the structure the fit traces
         tv = _fit._as_dtype_values(truth, jdt)
@@ -339,9 +342,11 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
         r = np.asarray(problem(u), dtype=float)
         cost = 0.5 * float(np.sum(r * r))
     jac = jac.reshape(-1, jac.shape[-1])
+    keep = [lab.split("[")[0] not in dropped for lab in problem.partition.labels()]
+    jac_fit = jac[:, keep]  # the conditioning of what the fit still solves for
     solve_bad = (_nonfinite(u) + _nonfinite([result.candidate.cost, cost]) + _nonfinite(result.predicted)
                  + sum(_nonfinite(fitted[k]) for k in free))
-    errors = {k: _param_error(k, fitted[k], truth[k]) for k in free}
+    errors = {k: _param_error(k, fitted[k], truth[k]) for k in free if k not in dropped}
     worst = max(errors, key=errors.get) if errors else ""
     obs = np.asarray(samples.observed, dtype=float)
     lum = obs.mean(axis=1)
@@ -355,9 +360,10 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
         "jac_start_nonfinite": jac_start, "jac_solution_nonfinite": _nonfinite(jac), "jac_entries": int(jac.size),
         "solve_nonfinite": solve_bad, "converged": bool(result.converged), "iterations": int(result.iterations),
         "cost": cost, "relative_rmse": float(result.metrics["relative_rmse"]),
-        "condition": _condition(jac), "max_error": errors.get(worst, 0.0), "worst": worst,
+        "condition": _condition(jac_fit), "max_error": errors.get(worst, 0.0), "worst": worst,
         "worst_fitted": fitted.get(worst), "worst_true": truth.get(worst),
         "undetermined": ";".join(k for k in result.undetermined if k in free),
+        "dropped": ";".join(dropped),
         "fit_time": fit_time,
     }
 
