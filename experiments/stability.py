@@ -231,8 +231,10 @@ CASES: List[Case] = [
     Case("coat_tir", "coat_ior 2.0 over specular_ior 1.3 (the spec's TIR fix)",
          {"base_color": (0.2, 0.4, 0.6), "specular_roughness": 0.3, "specular_ior": 1.3, "coat_weight": 1.0,
           "coat_roughness": 0.1, "coat_ior": 2.0}, "dielectric+coat",
-         remedy=f"with a fixed structure only specular_roughness is multi-started ({_MS}); the structure search "
-                f"also multi-starts the coat ({_layer_starts('coat')}); " + _UNDET),
+         remedy=f"a fixed structure multi-starts specular_roughness ({_MS}) and, combined with it, the coat "
+                f"({_layer_starts('coat')}); under a coat of higher IOR the spec's TIR fix uses the inverted ratio, "
+                f"so specular_ior 1.3 (ratio 1.3/2.0, inverted 1.54) and about 3.1 (ratio 1.54) give nearly the "
+                f"same base reflection: two minima the images barely tell apart; " + _UNDET),
     Case("single_light", "a capture with a single light",
          {"base_color": (0.5, 0.3, 0.2), "specular_roughness": 0.3}, "dielectric", scene="single",
          remedy=f"multi-start over specular_roughness ({_MS}); " + _UNDET),
@@ -346,7 +348,10 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
     jac_fit = jac[:, keep]  # the conditioning of what the fit still solves for
     solve_bad = (_nonfinite(u) + _nonfinite([result.candidate.cost, cost]) + _nonfinite(result.predicted)
                  + sum(_nonfinite(fitted[k]) for k in free))
-    errors = {k: _param_error(k, fitted[k], truth[k]) for k in free if k not in dropped}
+    # ... and the weight of a removed layer is arbitrary too (the layer without effect, e.g. a film of thickness 0)
+    gone = {k.split("_")[0] for k in dropped}
+    errors = {k: _param_error(k, fitted[k], truth[k]) for k in free
+              if k not in dropped and not (k.endswith("_weight") and k.split("_")[0] in gone)}
     worst = max(errors, key=errors.get) if errors else ""
     obs = np.asarray(samples.observed, dtype=float)
     lum = obs.mean(axis=1)

@@ -76,7 +76,7 @@ from ._lobes.fresnel import (
     metal_fresnel,
     specular_weighted_ior,
 )
-from ._lobes.fuzz import fuzz_albedo, fuzz_reflection
+from ._lobes.fuzz import fuzz_albedo, fuzz_reflection_and_albedo
 from ._lobes.microfacet import alpha_from_roughness, ggx_reflection, isotropic_alpha
 from ._lobes.thin_film import thin_film_conductor, thin_film_dielectric
 from ._lobes import transmission as _tr
@@ -493,7 +493,6 @@ def _evaluate(s: Structure, p: dict, wo, wi):
         below = wo[..., 2:3] < 0.0
         wo = jnp.where(below, _flip_z(wo), wo)
         wi = jnp.where(below, _flip_z(wi), wi)
-    mu_o = jnp.clip(wo[..., 2], 0.0, 1.0)
     p = materialise(p)
     b = _prepare(p, s)
     value = _base_substrate(p, s, b, wo, wi)
@@ -503,8 +502,7 @@ def _evaluate(s: Structure, p: dict, wo, wi):
     if s.fuzz:
         F = p["fuzz_weight"]
         r_f = p["fuzz_roughness"]
-        f_fuzz = _fuzz_reflection(wo, wi, r_f)
-        e_fuzz = _fuzz_albedo(mu_o, r_f)
+        f_fuzz, e_fuzz = _fuzz_terms(wo, wi, r_f)  # one table lookup for the lobe and its albedo
         value = (F[..., None] * p["fuzz_color"]) * f_fuzz[..., None] + (1.0 - F * e_fuzz)[..., None] * value
     if s.opacity:
         value = p["geometry_opacity"][..., None] * value
@@ -519,7 +517,7 @@ _film_conductor = jvp_by_partials("sssccs", "c")(
 _film_dielectric = jvp_by_partials("sssss", "c")(
     lambda cos_i, film_ior, thickness, base_ior, n_out: thin_film_dielectric(cos_i, film_ior, thickness,
                                                                              base_ior, n_out))
-_fuzz_reflection = jvp_by_partials("nns")(lambda wo, wi, r: fuzz_reflection(wo, wi, r))
+_fuzz_terms = jvp_by_partials("nns", "ss")(lambda wo, wi, r: fuzz_reflection_and_albedo(wo, wi, r))
 _fuzz_albedo = jvp_by_partials("ss")(lambda mu, r: fuzz_albedo(mu, r))
 
 

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["fuzz_reflection", "fuzz_albedo", "fuzz_ltc_pdf", "fuzz_ltc_coefficients", "FUZZ_MIN_ROUGHNESS"]
+__all__ = ["fuzz_reflection", "fuzz_albedo", "fuzz_reflection_and_albedo", "fuzz_ltc_pdf", "fuzz_ltc_coefficients", "FUZZ_MIN_ROUGHNESS"]
 
 FUZZ_MIN_ROUGHNESS = 0.0  # the table covers roughness 0 (simulated at 0.01); kept for API compatibility
 _INV_PI = 1.0 / math.pi
@@ -108,10 +108,16 @@ def fuzz_ltc_pdf(wo, wi, roughness):
     Evaluated in the frame rotated about n that puts wo in the +x half of the x-z plane.
     0 when wo.z <= 0 or wi.z <= 0.
     """
+    mu_o = jnp.clip(wo[..., 2], 0.0, 1.0)
+    a_inv, b_inv = fuzz_ltc_coefficients(mu_o, roughness)
+    return _ltc_pdf(wo, wi, a_inv, b_inv)
+
+
+def _ltc_pdf(wo, wi, a_inv, b_inv):
+    """fuzz_ltc_pdf with the inverse LTC coefficients (A, B) at wo already looked up."""
     mu_o_raw = wo[..., 2]
     mu_i_raw = wi[..., 2]
     upper = (mu_o_raw > 0.0) & (mu_i_raw > 0.0)
-    mu_o = jnp.clip(mu_o_raw, 0.0, 1.0)
 
     # Rotate wi about n by -phi_o so that wo lies in the +x half of the x-z plane.
     r2 = wo[..., 0] * wo[..., 0] + wo[..., 1] * wo[..., 1]
@@ -124,7 +130,6 @@ def fuzz_ltc_pdf(wo, wi, roughness):
     z = jnp.maximum(mu_i_raw, 0.0)
 
     # D(w) = max(w.z, 0)/pi * (A / |M^-1 w|^2)^2, with M^-1 w = (A x + B z, A y, z).
-    a_inv, b_inv = fuzz_ltc_coefficients(mu_o, roughness)
     ox = a_inv * x + b_inv * z
     oy = a_inv * y
     len2 = ox * ox + oy * oy + z * z
@@ -146,3 +151,10 @@ def fuzz_reflection(wo, wi, roughness):
       (...) value; 0 when wo.z <= 0 or wi.z <= 0. Not reciprocal (the LTC is conditioned on wo).
     """
     return fuzz_albedo(wo[..., 2], roughness) * fuzz_ltc_pdf(wo, wi, roughness)
+
+
+def fuzz_reflection_and_albedo(wo, wi, roughness):
+    """(fuzz_reflection(wo, wi, r), fuzz_albedo(wo.z, r)) from one table lookup (the same values)."""
+    a_inv, b_inv, r = _lookup(jnp.clip(wo[..., 2], 0.0, 1.0), roughness)
+    e = jnp.clip(r, 0.0, 1.0)
+    return e * _ltc_pdf(wo, wi, a_inv, b_inv), e
