@@ -151,11 +151,11 @@ def _variance_floor() -> str:
 _BOUND = (f"bounded parameters are sigmoid/softplus images of the unconstrained vector, so a bound is approached "
           f"geometrically and a value within {SNAP_TOLERANCE:g} of a closed bound is snapped onto it when the cost "
           f"does not grow (its standard error is then reported as one-sided; it is still reported as undetermined "
-          f"when moving it across its range changes the images by under 0.1 %)")
+          f"when moving it across its range changes no pixel by 0.1 %)")
 _METAL = ("the base is a discrete choice: base_metalness is fixed at 0 (dielectric) or 1 (metal) by the structure, "
           "so the solver never has to reach these bounds")
 _UNDET = ("a free parameter whose Gauss-Newton standard error (judged at no less than a 0.1 % residual) spans "
-          "more than half its range, or whose whole range changes the images by under 0.1 %, is reported in "
+          "more than half its range, or whose whole range changes no pixel by 0.1 %, is reported in "
           "`fit.undetermined` instead of being trusted")
 
 CASES: List[Case] = [

@@ -744,9 +744,11 @@ def fit(
 
         weight = np.asarray(arrays["weight"], dtype=float)
 
+        def residuals_of(vals):
+            return (np.asarray(_prediction(problem, _as_dtype_values(vals, jdt)), dtype=float) - obs) * weight
+
         def cost_of(vals):
-            p_ = np.asarray(_prediction(problem, _as_dtype_values(vals, jdt)), dtype=float)
-            return 0.5 * float(np.sum(((p_ - obs) * weight) ** 2))
+            return 0.5 * float(np.sum(residuals_of(vals) ** 2))
 
         # snap values that ended next to a closed bound onto it, when the cost does not grow
         cost_now = cost_of(values)
@@ -838,17 +840,17 @@ def fit(
                 # judged at no less than the SIGNIFICANCE level of residual: on noise-free data every
                 # parameter has a tiny standard error, also one that moves the images by < 0.1 % over its range
                 sdv = np.atleast_1d(std[name]) * judge
-                # linear screen: moving it by half its range changes the relative residual by < SIGNIFICANCE
-                # (RMS); the pseudo-inverse above gives a direction it cannot resolve zero variance instead
-                weak = np.all(col_norm[i:i + c] * 0.5 * width / math.sqrt(m) < SIGNIFICANCE)
-                flat = np.any(sdv > 0.5 * width) or (weak and _flat_over_range(name, values, cost_of, cost_now, m))
+                # linear screen: moving it by half its range changes no relative residual by SIGNIFICANCE (the
+                # column's norm bounds every entry); the pseudo-inverse above gives such a direction zero variance
+                weak = np.all(col_norm[i:i + c] * 0.5 * width < SIGNIFICANCE)
+                flat = np.any(sdv > 0.5 * width) or (weak and _flat_over_range(name, values, residuals_of))
                 if name in at_bound:
                     std[name] = None  # one-sided: the value sits on its bound
                     if flat:  # ... and moving it off the bound would barely change the images
                         undetermined[name] = "on its bound, where the data barely constrain it"
                 elif flat:
                     undetermined[name] = ("the data barely constrain it (its standard error spans its range, "
-                                          "or its whole range changes the images by under 0.1 %)")
+                                          "or its whole range changes no pixel by 0.1 %)")
                 i += c
         for n in NUMERIC_PARAMETERS:
             if n.startswith(UNOBSERVABLE_PREFIXES) and n in f["frozen_why"] and n not in disabled(
@@ -890,17 +892,19 @@ def fit(
     return result
 
 
-def _flat_over_range(name: str, values: Mapping[str, Any], cost_of, cost_now: float, m: int) -> bool:
+def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of) -> bool:
     """Whether setting ``name`` to each of its range's ends and middle (all channels at once; the
-    normalised range where the range is open) changes the relative residual by less than
-    SIGNIFICANCE (RMS over the m residuals): the data then cannot tell its values apart."""
+    normalised range where the range is open) changes every relative residual by less than
+    SIGNIFICANCE: no sample can then tell its values apart (a maximum, not an RMS, so that a
+    parameter seen only in a few highlight or grazing pixels still counts as determined)."""
     spec = PARAMETERS[name]
     lo, hi = spec.range if math.isfinite(spec.range[1]) else spec.norm
     lo = max(lo, spec.range[0])
+    r_now = residuals_of(values)
     for x in (lo, 0.5 * (lo + hi), hi):
         trial = dict(values)
         trial[name] = (x,) * 3 if spec.type == "color3" else x
-        if math.sqrt(max(2.0 * (cost_of(trial) - cost_now), 0.0) / m) >= SIGNIFICANCE:
+        if not np.max(np.abs(residuals_of(trial) - r_now)) < SIGNIFICANCE:
             return False
     return True
 
