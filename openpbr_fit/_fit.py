@@ -840,9 +840,10 @@ def fit(
                 # judged at no less than the SIGNIFICANCE level of residual: on noise-free data every
                 # parameter has a tiny standard error, also one that moves the images by < 0.1 % over its range
                 sdv = np.atleast_1d(std[name]) * judge
-                # linear screen: moving it by half its range changes no relative residual by SIGNIFICANCE (the
-                # column's norm bounds every entry); the pseudo-inverse above gives such a direction zero variance
-                weak = np.all(col_norm[i:i + c] * 0.5 * width < SIGNIFICANCE)
+                # linear screen (loose): moving it by half its range changes the relative residual by less than
+                # SIGNIFICANCE RMS; the range scan then decides by the largest change of any sample.  (The
+                # pseudo-inverse above gives a direction it cannot resolve zero variance instead.)
+                weak = np.all(col_norm[i:i + c] * 0.5 * width / math.sqrt(m) < SIGNIFICANCE)
                 flat = np.any(sdv > 0.5 * width) or (weak and _flat_over_range(name, values, residuals_of))
                 if name in at_bound:
                     std[name] = None  # one-sided: the value sits on its bound
