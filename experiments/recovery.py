@@ -283,7 +283,39 @@ def write_outputs(rows, out: Path, stem: str, head: str) -> str:
         w = csv.DictWriter(fh, fieldnames=list(rows[0].keys()))
         w.writeheader()
         w.writerows(rows)
+    plot(rows, out / f"{stem}.png")
     return readme
+
+
+def plot(rows: List[Dict[str, Any]], path: Path) -> None:
+    """Per material, the worst compared parameter's error over its tolerance (clean and noisy): 1 is the limit."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(r["material"] for r in rows))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.22 * len(names)), 4.0))
+    for noisy, marker, label in ((False, "o", "clean"), (True, "x", "with noise")):
+        xs, ys = [], []
+        for r in rows:
+            if (float(r["noise"]) > 0) != noisy:
+                continue
+            worst, err = r["worst"], float(r["worst_error"])
+            ratio = err / tolerance(worst, noisy) if worst else 0.0
+            xs.append(names.index(r["material"]))
+            ys.append(min(max(ratio, 1e-4), 1e3) if math.isfinite(ratio) else 1e3)
+        if xs:
+            ax.scatter(xs, ys, marker=marker, label=label)
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels([n.replace("open_pbr_", "") for n in names], rotation=90, fontsize=6)
+    ax.set_ylabel("worst parameter error / tolerance")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def why(row: Dict[str, Any]) -> str:
@@ -305,7 +337,12 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--cache", default=None, help="compilation cache folder to keep (XDG_CACHE_HOME of the fits); "
                     "default: a temporary folder shared by this run's fits")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--replot", action="store_true", help="only redraw DIR/recovery.png from DIR/recovery.csv")
     args = ap.parse_args(argv)
+    if args.replot:
+        with open(Path(args.out) / "recovery.csv", encoding="utf-8") as fh:
+            plot(list(csv.DictReader(fh)), Path(args.out) / "recovery.png")
+        return 0
     examples = Path(args.examples) if args.examples else default_examples()
     materials = opaque_examples(examples)
     if not materials:

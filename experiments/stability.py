@@ -470,7 +470,39 @@ def write_outputs(rows, cases, out: Path, stem: str, size: int, n_samples: int) 
         w.writeheader()
         for r in rows:
             w.writerow({k: (_fmt_value(v) if isinstance(v, tuple) else v) for k, v in r.items()})
+    plot(rows, out / f"{stem}.png")
     return text
+
+
+def plot(rows: List[Dict[str, Any]], path: Path) -> None:
+    """Per case and dtype: the largest parameter error and cond(J), with the limits that make a case hard."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(dict.fromkeys(r["case"] for r in rows))
+    fig, axes = plt.subplots(2, 1, figsize=(max(6.0, 0.35 * len(names)), 5.5), sharex=True)
+    for dtype, marker in (("float32", "o"), ("float64", "x")):
+        sel = [r for r in rows if r["dtype"] == dtype]
+        xs = [names.index(r["case"]) for r in sel]
+        err = [min(max(float(r["max_error"]), 1e-8), 1e2) for r in sel]
+        cond = [min(float(r["condition"]), 1e18) if float(r["condition"]) == float(r["condition"]) else 1e18
+                for r in sel]
+        axes[0].scatter(xs, err, marker=marker, label=dtype)
+        axes[1].scatter(xs, cond, marker=marker, label=dtype)
+    axes[0].axhline(ERROR_LIMIT, color="k", lw=0.8)
+    axes[1].axhline(COND_LIMIT, color="k", lw=0.8)
+    axes[0].set_ylabel("max parameter error")
+    axes[1].set_ylabel("cond(J) (inf drawn at 1e18)")
+    for ax in axes:
+        ax.set_yscale("log")
+    axes[0].legend()
+    axes[1].set_xticks(range(len(names)))
+    axes[1].set_xticklabels(names, rotation=90, fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
@@ -481,7 +513,12 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=None,
                     help="random subset of this many samples per capture (default 2400, quick 1200)")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--replot", action="store_true", help="only redraw DIR/stability.png from DIR/stability.csv")
     args = ap.parse_args(argv)
+    if args.replot:
+        with open(Path(args.out) / "stability.csv", encoding="utf-8") as fh:
+            plot(list(csv.DictReader(fh)), Path(args.out) / "stability.png")
+        return 0
     cases = [c for c in CASES if (not args.quick or c.name in QUICK) and (not args.only or c.name in args.only)]
     if not cases:
         raise SystemExit(f"no case selected; cases: {', '.join(c.name for c in CASES)}")

@@ -57,6 +57,7 @@ def test_stability_quick_outputs(stability):
     module, out = stability
     md, csv_path = out / "stability_quick.md", out / "stability_quick.csv"
     assert md.is_file() and csv_path.is_file()
+    assert (out / "stability_quick.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not (out / "stability.md").exists()  # quick runs never write the full results
     rows = _rows(csv_path)
     assert [r["case"] for r in rows] == list(module.QUICK)  # one float32 row per quick case
@@ -109,6 +110,7 @@ def test_recovery_quick(recovery):
     module, out = recovery
     md, csv_path = out / "recovery_quick.md", out / "recovery_quick.csv"
     assert md.is_file() and csv_path.is_file()
+    assert (out / "recovery_quick.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     rows = _rows(csv_path)
     assert [r["material"] for r in rows] == sorted(module.QUICK_MATERIALS)
     for r in rows:
