@@ -349,9 +349,9 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
     solve_bad = (_nonfinite(u) + _nonfinite([result.candidate.cost, cost]) + _nonfinite(result.predicted)
                  + sum(_nonfinite(fitted[k]) for k in free))
     # ... and the weight of a removed layer is arbitrary too (the layer without effect, e.g. a film of thickness 0)
-    gone = {k.split("_")[0] for k in dropped}
-    errors = {k: _param_error(k, fitted[k], truth[k]) for k in free
-              if k not in dropped and not (k.endswith("_weight") and k.split("_")[0] in gone)}
+    removed = {w for layer, w in _fit.LAYER_WEIGHT.items()
+               if getattr(structure, layer) and not getattr(result.structure, layer)}
+    errors = {k: _param_error(k, fitted[k], truth[k]) for k in free if k not in dropped and k not in removed}
     worst = max(errors, key=errors.get) if errors else ""
     obs = np.asarray(samples.observed, dtype=float)
     lum = obs.mean(axis=1)

@@ -154,20 +154,18 @@ class _SampleView:
 def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rtol: float, atol: float):
     """One solve of at most ``budget`` steps (a traced integer: ``lm`` only; the others run to
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
-    (u, cost, optimistix result code (0: successful), steps, JᵀJ at u or None, final damping)."""
+    (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype))
-    code = sol.result._value
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
-        return sol.value, sol.stats["cost"], code, sol.stats["num_steps"], sol.stats["jtj"], sol.stats["lambda"]
+        return sol.value, sol.stats["cost"], sol.result, sol.stats["num_steps"], sol.stats["jtj"], sol.stats["lambda"]
     r = problem(sol.value)
-    return sol.value, 0.5 * jnp.sum(r * r), code, sol.stats["num_steps"], None, damping
+    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping
 
 
-def _stop_reason(code: int) -> str:
-    """optimistix's message for a result code, first sentence only ('' for success)."""
-    msg = optx.RESULTS._index_to_message[int(code)]
-    return msg.split(". ")[0].split("\n")[0].rstrip(".")
+def _stop_reason(result) -> str:
+    """optimistix's message for a result, first sentence only ('' for success)."""
+    return optx.RESULTS[result].split(". ")[0].split("\n")[0].rstrip(".")
 
 
 def _layer_starts(layer: str):
@@ -241,9 +239,9 @@ def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: 
     is asked between pieces: when it says so the solve ends there, unconverged.
     """
     if solver != "lm":
-        u, cost, code, n, jtj, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype),
-                                        solver, max_steps, rtol, atol)
-        return u, float(cost), int(code) == 0, int(n), jtj, damping, _stop_reason(code)
+        u, cost, result, n, jtj, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype),
+                                          solver, max_steps, rtol, atol)
+        return u, float(cost), bool(result == optx.RESULTS.successful), int(n), jtj, damping, _stop_reason(result)
     done, u, t0 = 0, u0, time.perf_counter()
     while True:
         budget = min(PROGRESS_STEPS if label else steps, steps - done)
@@ -252,9 +250,8 @@ def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: 
         done, cost, damping = done + int(n), float(cost), float(lam)
         finished = int(n) < budget
         if finished or done >= steps or not math.isfinite(cost) or cancelled():
-            ok = finished and math.isfinite(cost)
-            why = "" if ok else ("non-finite cost" if not math.isfinite(cost) else "")
-            return u, cost, ok, done, jtj, damping, why
+            why = "" if math.isfinite(cost) else "non-finite cost"
+            return u, cost, finished and not why, done, jtj, damping, why
         say(f"  {label}: step {done}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
 
 
@@ -725,9 +722,8 @@ def fit(
         # refine the chosen structure on every sample, from the search's values -- unless the subset
         # fit is already at the dtype's rounding level (more samples cannot change what it found)
         refined = coarse and 2.0 * best.cost / m_search > (16.0 * float(jnp.finfo(jdt).eps)) ** 2
+        full = _Problem(fitted[key]["part"], fitted[key]["structure"], **arrays) if coarse else None
         if refined:  # ... or unless its values already fit every sample to REFINE_BELOW (noise-free data)
-            f0 = fitted[key]
-            full = _Problem(f0["part"], f0["structure"], **arrays)
             r_full = (np.asarray(_prediction(full, _as_dtype_values(values_of(key), jdt)), dtype=float)
                       - obs) * np.asarray(arrays["weight"], dtype=float)
             refined = not float(np.mean(r_full ** 2)) <= REFINE_BELOW ** 2
@@ -738,7 +734,7 @@ def fit(
             best = dataclasses.replace(best, bic=search_cost.bic)
         f = fitted[key]
         part, u = f["part"], f["u"]
-        problem = f["problem"] if not coarse or refined else _Problem(part, f["structure"], **arrays)
+        problem = f["problem"] if not coarse or refined else full
         values = values_of(key)
         warnings_out: List[str] = []
 
@@ -752,6 +748,7 @@ def fit(
 
         # snap values that ended next to a closed bound onto it, when the cost does not grow
         cost_now = cost_of(values)
+        r_values = None  # residuals at the final values, for the range scans below (computed once)
         at_bound = set()
         for name in part.free:
             spec = PARAMETERS[name]
@@ -844,7 +841,10 @@ def fit(
                 # SIGNIFICANCE RMS; the range scan then decides by the largest change of any sample.  (The
                 # pseudo-inverse above gives a direction it cannot resolve zero variance instead.)
                 weak = np.all(col_norm[i:i + c] * 0.5 * width / math.sqrt(m) < SIGNIFICANCE)
-                flat = np.any(sdv > 0.5 * width) or (weak and _flat_over_range(name, values, residuals_of))
+                if weak and r_values is None:
+                    r_values = residuals_of(values)
+                flat = np.any(sdv > 0.5 * width) or (weak and _flat_over_range(name, values, residuals_of,
+                                                                                 r_values))
                 if name in at_bound:
                     std[name] = None  # one-sided: the value sits on its bound
                     if flat:  # ... and moving it off the bound would barely change the images
@@ -893,7 +893,7 @@ def fit(
     return result
 
 
-def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of) -> bool:
+def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: np.ndarray) -> bool:
     """Whether setting ``name`` to each of its range's ends and middle (all channels at once; the
     normalised range where the range is open) changes every relative residual by less than
     SIGNIFICANCE: no sample can then tell its values apart (a maximum, not an RMS, so that a
@@ -901,7 +901,6 @@ def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of) -> bool
     spec = PARAMETERS[name]
     lo, hi = spec.range if math.isfinite(spec.range[1]) else spec.norm
     lo = max(lo, spec.range[0])
-    r_now = residuals_of(values)
     for x in (lo, 0.5 * (lo + hi), hi):
         trial = dict(values)
         trial[name] = (x,) * 3 if spec.type == "color3" else x

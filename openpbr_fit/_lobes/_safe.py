@@ -123,8 +123,8 @@ def _partials(fun, primals, live, n_out):
 
 #: Evaluate the value of jvp_by_partials functions in a branch of its own (:func:`isolated`): a buffer per lobe
 #: value instead of fusing the lobe into its consumers (which recomputes its per-sample scalar parts for every
-#: colour channel and duplicates its sqrt / sin / cos into several fusions).  About 2.5x faster evaluation of
-#: the full opaque model on XLA CPU (float32 and float64).
+#: colour channel and duplicates its sqrt / sin / cos into several fusions).  Full opaque model, float32, 10^5
+#: samples, XLA CPU: 2.3 -> 4.4 M samples/s evaluated (experiments/bench_bsdf.py, old and new back to back).
 MATERIALISE_OUTPUTS = True
 
 

@@ -40,7 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["fuzz_reflection", "fuzz_albedo", "fuzz_reflection_and_albedo", "fuzz_ltc_pdf", "fuzz_ltc_coefficients", "FUZZ_MIN_ROUGHNESS"]
+__all__ = ["fuzz_reflection", "fuzz_albedo", "fuzz_reflection_and_albedo", "fuzz_ltc_pdf", "fuzz_ltc_coefficients",
+           "FUZZ_MIN_ROUGHNESS"]
 
 FUZZ_MIN_ROUGHNESS = 0.0  # the table covers roughness 0 (simulated at 0.01); kept for API compatibility
 _INV_PI = 1.0 / math.pi
@@ -150,7 +151,7 @@ def fuzz_reflection(wo, wi, roughness):
     Returns:
       (...) value; 0 when wo.z <= 0 or wi.z <= 0. Not reciprocal (the LTC is conditioned on wo).
     """
-    return fuzz_albedo(wo[..., 2], roughness) * fuzz_ltc_pdf(wo, wi, roughness)
+    return fuzz_reflection_and_albedo(wo, wi, roughness)[0]
 
 
 def fuzz_reflection_and_albedo(wo, wi, roughness):
