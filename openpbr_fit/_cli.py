@@ -55,10 +55,14 @@ def _parse_freeze(items):
 
 
 def enable_compilation_cache(folder=None) -> Path:
-    """Turn on JAX's persistent compilation cache in a user cache folder (or ``folder``)."""
+    """Turn on JAX's persistent compilation cache in a user cache folder (or ``folder``), and keep the
+    fitter's own compiled functions in its ``executables`` subfolder (see ``openpbr_fit._aot``: a
+    repeated fit then also skips tracing and lowering)."""
     import os
 
     import jax
+
+    from . import _aot
 
     if folder is None:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -67,6 +71,7 @@ def enable_compilation_cache(folder=None) -> Path:
     jax.config.update("jax_compilation_cache_dir", str(folder))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    _aot.enable(Path(folder) / "executables")
     return Path(folder)
 
 

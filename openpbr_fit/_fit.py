@@ -60,6 +60,7 @@ from ._material import Material
 from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from ._reparam import Partition, as_python, near_bound
 from ._solvers import SOLVERS, _normal_equations, solve
+from ._aot import cached_jit
 
 LAYERS = ("coat", "fuzz", "thin_film", "emission", "anisotropic")
 """Optional layers the structure search may add to a base."""
@@ -150,7 +151,7 @@ class _SampleView:
     exposure: Any
 
 
-@eqx.filter_jit
+@cached_jit
 def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rtol: float, atol: float):
     """One solve of at most ``budget`` steps (a traced integer: ``lm`` only; the others run to
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
@@ -190,7 +191,7 @@ back for the warm start, which was fitted without one."""
 FILM_START_IOR = (1.4, 2.0, 2.6)
 
 
-@eqx.filter_jit
+@cached_jit
 def _grid_costs(problem: "_Problem", values, names: Tuple[str, ...], grid):
     """½‖r‖² at each row of ``grid`` (G, len(names)), the named values replaced by the row."""
 
@@ -255,15 +256,35 @@ def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: 
         say(f"  {label}: step {done}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
 
 
-@eqx.filter_jit
+@cached_jit
 def _curvature(problem: _Problem, u):
     _, cost, jtj, jtr, _ = _normal_equations(lambda y, a: (problem(y), None), u, None)
     return cost, jtj
 
 
-@eqx.filter_jit
+@cached_jit
 def _prediction(problem: _Problem, values):
     return problem.predict(values)
+
+
+@cached_jit
+def _packed(partition: Partition, values, dtype: str):
+    """``partition.pack`` compiled (host-side eager calls would compile each primitive anew per process)."""
+    return partition.pack(values, dtype=jnp.dtype(dtype))
+
+
+@cached_jit
+def _unpacked(partition: Partition, u):
+    return partition.unpack(u)
+
+
+@cached_jit
+def _dx_du(partition: Partition, u):
+    """The diagonal of d(parameter values)/du (each entry of u maps to one value)."""
+    def flat(y):
+        v = partition.unpack(y)
+        return jnp.concatenate([jnp.ravel(jnp.asarray(v[n])) for n in partition.free])
+    return jnp.diag(jax.jacfwd(flat)(u))
 
 
 # ------------------------------------------------------------------------------------------ result
@@ -474,7 +495,7 @@ def _as_dtype_values(values: Mapping[str, Any], dtype) -> Dict[str, Any]:
         if PARAMETERS[k].type == "boolean":
             out[k] = bool(x)
         else:
-            out[k] = jnp.asarray(x, dtype=dtype)
+            out[k] = jnp.asarray(np.asarray(x, dtype=dtype))  # converted on the host: no XLA call
     return out
 
 
@@ -538,12 +559,10 @@ def fit(
         weights_all = _weights(obs)
 
         def arrays_of(sel):
-            return dict(
-                wo=jnp.asarray(samples.wo[sel], jdt), wi=jnp.asarray(samples.wi[sel], jdt),
-                illuminance=jnp.asarray(samples.illuminance[sel], jdt),
-                exposure=jnp.asarray(samples.exposure[sel], jdt),
-                observed=jnp.asarray(obs[sel], jdt), weight=jnp.asarray(weights_all[sel], jdt),
-            )
+            def host(a):  # converted with numpy: an eager jnp conversion compiles an XLA call per process
+                return jnp.asarray(np.asarray(a[sel], dtype=jdt))
+            return dict(wo=host(samples.wo), wi=host(samples.wi), illuminance=host(samples.illuminance),
+                        exposure=host(samples.exposure), observed=host(obs), weight=host(weights_all))
 
         everything = np.arange(len(samples))
         arrays = arrays_of(everything)
@@ -606,7 +625,8 @@ def fit(
                          else float(_clip_start(k, x))) for k, x in v.items()}
                 part = Partition(fr, {k: x for k, x in _as_dtype_values(v, jdt).items() if k not in fr})
                 problem = _Problem(part, s, **data)
-                u0 = part.pack(v, dtype=jdt)
+                u0 = _packed(part, {n: x for n, x in _as_dtype_values(v, jdt).items() if n in fr},
+                             np.dtype(jdt).name)
                 if u_start is not None and u_start.shape == u0.shape:
                     u0 = u_start  # the search's own optimum (not clipped off the bounds again)
                 tc = time.perf_counter()
@@ -656,7 +676,7 @@ def fit(
         def values_of(key):
             """Fitted values; the frozen ones exactly as given (not rounded through the solver's dtype)."""
             f = fitted[key]
-            out = as_python(f["part"].unpack(f["u"]))
+            out = as_python(_unpacked(f["part"], f["u"]))
             out.update({k: x for k, x in f["start"].items() if k not in f["part"].free})
             return out
 
@@ -802,9 +822,7 @@ def fit(
         correlations: List[Tuple[str, str, float]] = []
         undetermined: Dict[str, str] = {}
         if k:
-            dxdu = np.asarray(jax.jacfwd(lambda y: jnp.concatenate(
-                [jnp.ravel(jnp.asarray(part.unpack(y)[n])) for n in part.free]))(u), dtype=float)
-            dxdu = np.diag(dxdu)
+            dxdu = np.asarray(_dx_du(part, u), dtype=float)
             # curvature in parameter space: J_x = J_u / (dx/du), well scaled even next to a bound
             live = (np.abs(dxdu) > 1e-30) & np.all(np.isfinite(jtj), axis=0)
             jtj_x = np.zeros_like(jtj)

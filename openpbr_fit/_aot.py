@@ -1,0 +1,235 @@
+"""Compiled functions kept on disk, so that a repeated fit skips tracing, lowering and compiling.
+
+JAX's persistent compilation cache saves only the XLA compile: every new process still traces the
+Python function and lowers it to StableHLO, which for the fitter's solve (a Levenberg–Marquardt loop
+around the BSDF's Jacobian) takes about a second per structure.  :func:`cached_jit` wraps a function
+like ``equinox.filter_jit`` and, while :func:`enable` has named a folder, also stores each
+executable it compiles there (``jax.experimental.serialize_executable``), keyed by
+
+* the function's module and name,
+* a fingerprint of this package's files (its code and lookup tables) and of the versions of jax,
+  jaxlib, equinox, lineax, optimistix and numpy,
+* the platform, the device kind and the CPU's feature flags,
+* the call's static arguments and pytree structure (their ``repr``) and every array argument's shape,
+  dtype and weak type, and whether 64-bit mode is on.
+
+A later process with the same key loads the executable (milliseconds) instead of rebuilding it.  A key
+that cannot be formed faithfully (a static argument whose ``repr`` shows a memory address), an entry
+that does not load, or a result that cannot be pickled falls back to ``filter_jit``; entries are
+written atomically, so a crash leaves no half-written file behind.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pickle
+import platform
+import re
+import tempfile
+import threading
+from importlib import metadata
+from pathlib import Path
+from typing import Any, Callable, Dict, Optional
+
+import equinox as eqx
+import jax
+
+_FOLDER: Optional[Path] = None
+_ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
+_LOAD_LOCK = threading.Lock()
+FORMAT = 2
+"""Bumped when the layout of an entry changes."""
+
+
+def enable(folder) -> Path:
+    """Store and look up compiled functions in ``folder`` (created when missing)."""
+    global _FOLDER
+    path = Path(folder)
+    path.mkdir(parents=True, exist_ok=True)
+    _FOLDER = path
+    return path
+
+
+def disable() -> None:
+    """Stop using the on-disk store (compiled functions stay cached in memory)."""
+    global _FOLDER
+    _FOLDER = None
+
+
+def folder() -> Optional[Path]:
+    """The folder in use, or None."""
+    return _FOLDER
+
+
+@functools.lru_cache(maxsize=1)
+def fingerprint() -> str:
+    """A digest of this package's files and of the libraries and machine its executables depend on."""
+    h = hashlib.sha256(f"format {FORMAT}".encode())
+    root = Path(__file__).resolve().parent
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and p.suffix in (".py", ".npz", ".npy", ".json") and "__pycache__" not in p.parts:
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    for dist in ("jax", "jaxlib", "equinox", "lineax", "optimistix", "numpy"):
+        try:
+            h.update(f"{dist} {metadata.version(dist)}".encode())
+        except metadata.PackageNotFoundError:
+            h.update(f"{dist} missing".encode())
+    h.update(platform.machine().encode())
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith("flags")), "")
+        h.update(flags.encode())
+    except OSError:
+        h.update(platform.processor().encode())
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=1)
+def _prepare_backend() -> None:
+    """Lower (not run) a Cholesky factorisation once per process before loading any executable.
+
+    On CPU, jaxlib fills in its LAPACK kernels' function pointers when the first linear-algebra
+    operation is lowered; an executable loaded from disk into a process that has lowered none calls
+    through null pointers and crashes (measured: a deserialised Cholesky or SVD segfaults, an
+    elementwise function does not).  The solvers' steps use both."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    jax.jit(jnp.linalg.cholesky).lower(np.eye(2, dtype=np.float32))
+
+
+def _aval_text(x) -> str:
+    return f"{x.dtype}{tuple(x.shape)}{'w' if getattr(x, 'weak_type', False) else ''}"
+
+
+class _Entry:
+    __slots__ = ("compiled", "out_static")
+
+    def __init__(self, compiled, out_static):
+        self.compiled = compiled
+        self.out_static = out_static
+
+
+class CachedJit:
+    """``equinox.filter_jit(fn)``, with the compiled executables also kept on disk (see the module)."""
+
+    def __init__(self, fn: Callable):
+        self._fn = fn
+        self._jit = eqx.filter_jit(fn)
+        self._name = f"{fn.__module__}.{fn.__qualname__}"
+        self._memory: Dict[str, _Entry] = {}
+        self._lock = threading.Lock()
+        functools.update_wrapper(self, fn)
+
+    def _key(self, treedef, static, leaves) -> Optional[str]:
+        static_leaves, static_def = jax.tree_util.tree_flatten(static)
+        text = "\n".join([
+            self._name, fingerprint(), str(treedef), str(static_def), repr(static_leaves),
+            ",".join(_aval_text(x) for x in leaves), f"x64={jax.config.jax_enable_x64}",
+            jax.default_backend(), jax.devices()[0].device_kind,
+        ])
+        if _ADDRESS.search(text):
+            return None  # an object without a faithful repr: not keyed across processes
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def _build(self, treedef, static, leaves) -> _Entry:
+        box = []
+
+        def flat(*xs):
+            args, kwargs = eqx.combine(jax.tree_util.tree_unflatten(treedef, xs), static)
+            dynamic, out_static = eqx.partition(self._fn(*args, **kwargs), eqx.is_array)
+            out_leaves, out_def = jax.tree_util.tree_flatten(dynamic)
+            # the result's structure is kept as a Python object (its leaves replaced by None), not as a
+            # pickled PyTreeDef, and the executable itself returns a flat tuple
+            box.append(eqx.combine(jax.tree_util.tree_unflatten(out_def, [_Slot(i) for i in range(len(out_leaves))]),
+                                   out_static))
+            return tuple(out_leaves)
+
+        compiled = jax.jit(flat).lower(*leaves).compile()
+        return _Entry(compiled, box[0])
+
+    def _load(self, path: Path, n_in: int) -> Optional[_Entry]:
+        from jax.experimental import serialize_executable
+
+        try:
+            with open(path, "rb") as f:
+                payload, n_out, skeleton = pickle.load(f)
+            in_tree = jax.tree_util.tree_structure((tuple(range(n_in)), {}))
+            out_tree = jax.tree_util.tree_structure(tuple(range(n_out)))
+            with _LOAD_LOCK:  # deserialising executables from several threads at once is not safe
+                _prepare_backend()
+                compiled = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+            return _Entry(compiled, skeleton)
+        except Exception:  # a stale or damaged entry: rebuilt and replaced below
+            return None
+
+    @staticmethod
+    def _store(path: Path, entry: _Entry, n_out: int) -> None:
+        from jax.experimental import serialize_executable
+
+        try:
+            with _LOAD_LOCK:
+                payload, _, _ = serialize_executable.serialize(entry.compiled)
+            data = pickle.dumps((payload, n_out, entry.out_static))
+        except Exception:
+            return  # not serialisable: kept in memory only
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        except OSError:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+
+    def __call__(self, *args, **kwargs):
+        store = _FOLDER
+        if store is None:
+            return self._jit(*args, **kwargs)
+        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
+        leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+        key = self._key(treedef, static, leaves)
+        if key is None:
+            return self._jit(*args, **kwargs)
+        with self._lock:
+            entry = self._memory.get(key)
+        if entry is None:
+            path = store / f"{key}.exe"
+            entry = self._load(path, len(leaves)) if path.exists() else None
+            if entry is None:
+                entry = self._build(treedef, static, leaves)
+                self._store(path, entry, _count_slots(entry.out_static))
+            with self._lock:
+                entry = self._memory.setdefault(key, entry)
+        outs = entry.compiled(*leaves)
+        return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
+                                      is_leaf=lambda x: isinstance(x, _Slot))
+
+
+class _Slot:
+    """Stands for the executable's i-th output in a stored result's structure."""
+
+    __slots__ = ("index",)
+
+    def __init__(self, index: int):
+        self.index = index
+
+    def __reduce__(self):
+        return (_Slot, (self.index,))
+
+
+def _count_slots(tree) -> int:
+    return sum(isinstance(x, _Slot) for x in jax.tree_util.tree_leaves(tree, is_leaf=lambda x: isinstance(x, _Slot)))
+
+
+def cached_jit(fn: Callable) -> CachedJit:
+    """Decorator: see :class:`CachedJit`."""
+    return CachedJit(fn)
+
+
+__all__ = ["cached_jit", "CachedJit", "enable", "disable", "folder", "fingerprint"]

@@ -1,0 +1,142 @@
+"""The on-disk store of compiled functions (openpbr_fit._aot): hits skip tracing, keys separate what
+differs, damaged entries are rebuilt, and an executable loaded into a fresh process runs (LAPACK)."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from openpbr_fit import _aot
+
+TRACES = []
+
+
+def _solve(a, b, scale):
+    TRACES.append(scale)
+    m = a @ a.T + jnp.eye(a.shape[0], dtype=a.dtype)
+    return {"x": jnp.linalg.solve(m, b) * scale, "note": "kept"}
+
+
+@pytest.fixture
+def store(tmp_path):
+    folder = _aot.folder()
+    _aot.enable(tmp_path / "exe")
+    yield tmp_path / "exe"
+    if folder is None:
+        _aot.disable()
+    else:
+        _aot.enable(folder)
+
+
+def _expected(a, b, scale):
+    m = a @ a.T + np.eye(a.shape[0])
+    return np.linalg.solve(m, b) * scale
+
+
+def test_store_and_load_without_tracing(store):
+    a = np.random.default_rng(1).normal(size=(4, 4)).astype(np.float32)
+    b = np.arange(4, dtype=np.float32)
+    TRACES.clear()
+    first = _aot.CachedJit(_solve)(a, b, 2.0)
+    assert TRACES == [2.0]
+    assert len(list(store.glob("*.exe"))) == 1
+    again = _aot.CachedJit(_solve)(a, b, 2.0)  # a new wrapper: nothing in memory, loaded from disk
+    assert TRACES == [2.0]
+    assert again["note"] == "kept"
+    np.testing.assert_allclose(np.asarray(again["x"]), np.asarray(first["x"]), rtol=0, atol=0)
+    np.testing.assert_allclose(np.asarray(first["x"]), _expected(a, b, 2.0), rtol=1e-4)
+
+
+def test_keys_separate_static_values_shapes_and_dtypes(store):
+    a = np.eye(3, dtype=np.float32)
+    b = np.ones(3, dtype=np.float32)
+    f = _aot.CachedJit(_solve)
+    TRACES.clear()
+    f(a, b, 1.0)
+    f(a, b, 3.0)  # another static value
+    f(np.eye(2, dtype=np.float32), b[:2], 1.0)  # another shape
+    with jax.enable_x64(True):
+        f(a.astype(np.float64), b.astype(np.float64), 1.0)  # another dtype
+    assert len(TRACES) == 4
+    assert len(list(store.glob("*.exe"))) == 4
+    np.testing.assert_allclose(np.asarray(f(a, b, 3.0)["x"]), _expected(a, b, 3.0), rtol=1e-5)
+    assert len(TRACES) == 4
+
+
+def test_damaged_entry_is_rebuilt(store):
+    a = np.eye(3, dtype=np.float32)
+    b = np.ones(3, dtype=np.float32)
+    TRACES.clear()
+    _aot.CachedJit(_solve)(a, b, 1.0)
+    (entry,) = store.glob("*.exe")
+    entry.write_bytes(b"not an executable")
+    out = _aot.CachedJit(_solve)(a, b, 1.0)
+    assert len(TRACES) == 2
+    np.testing.assert_allclose(np.asarray(out["x"]), _expected(a, b, 1.0), rtol=1e-5)
+    assert entry.read_bytes() != b"not an executable"
+    assert not list(store.glob("*.tmp"))
+
+
+def test_unfaithful_static_argument_is_not_stored(store):
+    calls = []
+
+    def apply(fn, x):
+        calls.append(1)
+        return fn(x)
+
+    f = _aot.CachedJit(apply)
+    out = f(lambda x: x * 2.0, jnp.ones(2))  # a lambda's repr holds its address
+    np.testing.assert_allclose(np.asarray(out), 2.0)
+    assert not list(store.glob("*.exe"))
+
+
+def test_disabled_store_writes_nothing(tmp_path):
+    folder = _aot.folder()
+    _aot.disable()
+    try:
+        out = _aot.CachedJit(_solve)(np.eye(2, dtype=np.float32), np.ones(2, np.float32), 1.0)
+        np.testing.assert_allclose(np.asarray(out["x"]), 0.5, rtol=1e-6)
+    finally:
+        if folder is not None:
+            _aot.enable(folder)
+
+
+SCRIPT = textwrap.dedent("""
+    import sys
+    import numpy as np
+    import jax.numpy as jnp
+    from openpbr_fit import _aot
+
+    traced = []
+
+    def step(a, b):
+        traced.append(1)
+        m = a @ a.T + jnp.eye(a.shape[0], dtype=a.dtype)
+        u, s, vt = jnp.linalg.svd(m)
+        return jnp.linalg.cholesky(m), s, jnp.linalg.solve(m, b)
+
+    _aot.enable(sys.argv[1])
+    a = np.random.default_rng(0).normal(size=(5, 5)).astype(np.float32)
+    l, s, x = _aot.cached_jit(step)(a, np.ones(5, np.float32))
+    np.save(sys.argv[2], np.concatenate([np.ravel(l), s, x]))
+    print("traced", len(traced))
+""")
+
+
+def test_fresh_process_runs_a_loaded_linear_algebra_executable(tmp_path):
+    script = tmp_path / "step.py"
+    script.write_text(SCRIPT)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    outs = []
+    for i in range(2):
+        proc = subprocess.run([sys.executable, str(script), str(tmp_path / "exe"), str(tmp_path / f"out{i}.npy")],
+                              capture_output=True, text=True, env=env, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]  # a loaded LAPACK call without set-up segfaults
+        outs.append(proc.stdout.strip())
+    assert outs == ["traced 1", "traced 0"]
+    np.testing.assert_array_equal(np.load(tmp_path / "out0.npy"), np.load(tmp_path / "out1.npy"))
