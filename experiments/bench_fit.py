@@ -3,7 +3,9 @@
     python experiments/bench_fit.py [--only NAME ...] [--quick] [--out DIR]
 
 Each capture is fitted twice in fresh processes with the CLI's default settings: first with an empty
-persistent compilation cache (cold: compile included), then again (warm).  The table gives the
+cache (cold: tracing and compiling included), then again (warm: JAX's persistent compilation cache and
+the fitter's stored executables, see openpbr_fit/_aot.py).  A warm run whose result differs from the
+cold one's is marked in the table.  The table gives the
 chosen structure against the true one (from ground_truth.json), the relative RMSE of the fitted
 images, the wall and compile times.  Writes experiments/results/bench_fit.md and the README section
 `fit-timing`.
@@ -72,6 +74,9 @@ def main(argv=None):
             truth = true_structure(gt)
             ok = "" if cold["structure"] == truth else " (differs)"
             warm_text = "-" if warm is None else f"{warm['wall']:.1f} s"
+            if warm is not None and (warm["structure"] != cold["structure"]
+                                     or abs(warm["rel_rmse"] - cold["rel_rmse"]) > 1e-6 * max(cold["rel_rmse"], 1e-9)):
+                warm_text += f" (differs: {warm['structure']}, {warm['rel_rmse']:.2e})"
             rows.append(f"| {name} | {truth} | {cold['structure']}{ok} | {cold['rel_rmse']:.2e} | "
                         f"{cold['wall']:.1f} s ({cold['compile']:.1f} s) | {warm_text} |")
             print(rows[-1], flush=True)
