@@ -39,12 +39,13 @@ def true_structure(gt: dict) -> str:
 
 def run(folder: Path, cache: Path, out: Path) -> dict:
     env = dict(os.environ, XDG_CACHE_HOME=str(cache))
+    out.unlink(missing_ok=True)  # a failed run must not leave the previous run's result behind
     t0 = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "openpbr_fit", "fit", str(folder), "-o", str(out), "--force",
-                           "--quiet"], env=env, capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-m", "openpbr_fit", "fit", str(folder), "-o", str(out), "--quiet"],
+                          env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    if not out.exists():
-        raise RuntimeError(f"{folder}: fit failed: {proc.stderr[-2000:]}")
+    if proc.returncode != 0 or not out.exists():
+        raise RuntimeError(f"{folder}: fit failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
     fit = json.loads(out.read_text())["fit"]
     return {"wall": wall, "compile": fit["compile_time_s"], "structure": fit["structure"],
             "rel_rmse": fit["metrics"]["relative_rmse"], "rc": proc.returncode}

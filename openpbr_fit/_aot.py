@@ -27,8 +27,10 @@ import os
 import pickle
 import platform
 import re
+import secrets
 import tempfile
 import threading
+import time
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Dict, Optional
@@ -39,7 +41,9 @@ import jax
 _FOLDER: Optional[Path] = None
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _LOAD_LOCK = threading.Lock()
-FORMAT = 2
+_SPANS: list = []
+"""(start, end, 'build'|'load') of every build and load, perf_counter seconds (see :func:`spans`)."""
+FORMAT = 3
 """Bumped when the layout of an entry changes."""
 
 
@@ -61,6 +65,12 @@ def disable() -> None:
 def folder() -> Optional[Path]:
     """The folder in use, or None."""
     return _FOLDER
+
+
+def spans(since: float = float("-inf")):
+    """(start, end, kind) of the builds (trace, lower, compile) and loads since ``since``
+    (``time.perf_counter()`` seconds), kind 'build' or 'load'."""
+    return [x for x in list(_SPANS) if x[0] >= since]
 
 
 @functools.lru_cache(maxsize=1)
@@ -148,12 +158,20 @@ class CachedJit:
                                    out_static))
             return tuple(out_leaves)
 
+        # A name of its own for every build: an executable that JAX's persistent compilation cache
+        # returns (same module, same name) serialises without its machine code, and loading that in
+        # another process fails with "Function ... not found" (measured with jaxlib 0.10.2).  Two of
+        # our functions can lower to the same module (e.g. a prediction for two partitions).
+        flat.__name__ = f"openpbr_fit_{self._fn.__name__}_{secrets.token_hex(6)}"
+        t0 = time.perf_counter()
         compiled = jax.jit(flat).lower(*leaves).compile()
+        _SPANS.append((t0, time.perf_counter(), "build"))
         return _Entry(compiled, box[0])
 
     def _load(self, path: Path, n_in: int) -> Optional[_Entry]:
         from jax.experimental import serialize_executable
 
+        t0 = time.perf_counter()
         try:
             with open(path, "rb") as f:
                 payload, n_out, skeleton = pickle.load(f)
@@ -162,6 +180,7 @@ class CachedJit:
             with _LOAD_LOCK:  # deserialising executables from several threads at once is not safe
                 _prepare_backend()
                 compiled = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+            _SPANS.append((t0, time.perf_counter(), "load"))
             return _Entry(compiled, skeleton)
         except Exception:  # a stale or damaged entry: rebuilt and replaced below
             return None
@@ -201,12 +220,21 @@ class CachedJit:
         if entry is None:
             path = store / f"{key}.exe"
             entry = self._load(path, len(leaves)) if path.exists() else None
+            outs = None
+            if entry is not None:
+                try:  # the first run of a loaded executable is checked: a bad one is rebuilt
+                    outs = jax.block_until_ready(entry.compiled(*leaves))
+                except Exception:
+                    entry = None
             if entry is None:
                 entry = self._build(treedef, static, leaves)
                 self._store(path, entry, _count_slots(entry.out_static))
             with self._lock:
                 entry = self._memory.setdefault(key, entry)
-        outs = entry.compiled(*leaves)
+            if outs is None:
+                outs = entry.compiled(*leaves)
+        else:
+            outs = entry.compiled(*leaves)
         return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
                                       is_leaf=lambda x: isinstance(x, _Slot))
 
@@ -232,4 +260,4 @@ def cached_jit(fn: Callable) -> CachedJit:
     return CachedJit(fn)
 
 
-__all__ = ["cached_jit", "CachedJit", "enable", "disable", "folder", "fingerprint"]
+__all__ = ["cached_jit", "CachedJit", "enable", "disable", "folder", "fingerprint", "spans"]

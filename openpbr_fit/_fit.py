@@ -60,6 +60,7 @@ from ._material import Material
 from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from ._reparam import Partition, as_python, near_bound
 from ._solvers import SOLVERS, _normal_equations, solve
+from . import _aot
 from ._aot import cached_jit
 
 LAYERS = ("coat", "fuzz", "thin_film", "emission", "anisotropic")
@@ -904,7 +905,7 @@ def fit(
         free=free_out, frozen=f["frozen_why"], disabled=tuple(sorted(off)), undetermined=undetermined,
         std_errors=std, correlations=correlations, metrics=metrics, per_image=per_image,
         samples_used=len(samples), samples_dropped=samples.dropped.as_dict(), solver=solver,
-        iterations=best.iterations, converged=best.converged, wall_time=wall, compile_time=_union(compile_spans),
+        iterations=best.iterations, converged=best.converged, wall_time=wall, compile_time=_compile_time(compile_spans, t_start),
         history=history, warnings=warnings_out, predicted=pred, samples=samples,
     )
     material.fit = result.fit_section()
@@ -925,6 +926,15 @@ def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: 
         if not np.max(np.abs(residuals_of(trial) - r_now)) < SIGNIFICANCE:
             return False
     return True
+
+
+def _compile_time(first_calls: Sequence[Tuple[float, float]], t_start: float) -> float:
+    """Seconds spent building (tracing, lowering, compiling) or loading compiled functions: measured by
+    the on-disk store when it is on, else estimated by the first calls of each candidate's solve
+    (which include their compile)."""
+    if _aot.folder() is not None:
+        return _union([(a, b) for a, b, _ in _aot.spans(t_start)])
+    return _union(first_calls)
 
 
 def _union(spans: Sequence[Tuple[float, float]]) -> float:

@@ -140,3 +140,42 @@ def test_fresh_process_runs_a_loaded_linear_algebra_executable(tmp_path):
         outs.append(proc.stdout.strip())
     assert outs == ["traced 1", "traced 0"]
     np.testing.assert_array_equal(np.load(tmp_path / "out0.npy"), np.load(tmp_path / "out1.npy"))
+
+
+def test_builds_never_come_from_jax_persistent_cache(tmp_path, store):
+    """Two keys whose functions lower to the same module: the second build must still be compiled (an
+    executable from JAX's persistent cache serialises without its machine code)."""
+    script = tmp_path / "twice.py"
+    script.write_text(textwrap.dedent("""
+        import sys
+        import jax
+        import jax.numpy as jnp
+        import numpy as np
+        from openpbr_fit import _aot
+
+        jax.config.update("jax_compilation_cache_dir", sys.argv[1] + "/jax")
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+        _aot.enable(sys.argv[1] + "/exe")
+
+        traced = []
+
+        def shade(x, label):  # ``label`` changes the key, not the lowered module
+            traced.append(label)
+            return jnp.sin(x) * jnp.exp(-x) + jnp.cos(x[::-1])
+
+        f = _aot.cached_jit(shade)
+        x = np.linspace(0.0, 1.0, 257, dtype=np.float32)
+        print(float(f(x, "a").sum()), float(f(x, "b").sum()))
+        print("traced", len(traced))
+    """))
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    runs = [subprocess.run([sys.executable, str(script), str(tmp_path / "c")], capture_output=True, text=True,
+                           env=env, timeout=300) for _ in range(3)]
+    for proc in runs:
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    values = [proc.stdout.splitlines()[0] for proc in runs]
+    assert len(set(values)) == 1
+    # built once each in the first run; later runs load both (a broken entry would be rebuilt)
+    assert [proc.stdout.splitlines()[1] for proc in runs] == ["traced 2", "traced 0", "traced 0"]
+    assert len(list((tmp_path / "c" / "exe").glob("*.exe"))) == 2
