@@ -43,7 +43,7 @@ import math
 import os
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
@@ -579,13 +579,18 @@ def fit(
         history: List[Tuple[float, float, str]] = []
         seen: Dict[Tuple, Candidate] = {}
         fitted: Dict[Tuple, Dict[str, Any]] = {}
+        record_lock = threading.Lock()
+        search_over = threading.Event()  # set when the search has chosen: later candidates record nothing
 
         def run_candidate(*args, **kwargs):
             with jax.enable_x64(dtype == "float64"):  # a thread-local setting: worker threads need it too
                 return fit_candidate(*args, **kwargs)
 
         def fit_candidate(base: str, layers: Tuple[str, ...], warm: Mapping[str, Any], starts: Sequence[Dict],
-                          from_data: bool = False, data=None, final: bool = False, u_start=None):
+                          from_data: bool = False, data=None, final: bool = False, u_start=None,
+                          round_over: Optional[threading.Event] = None):
+            """One candidate structure; ``round_over``: the event of its layer round (None for the bases and
+            the final refine), set once a candidate of the round fits below the floor."""
             data = arrays_search if data is None else data
             m_data = int(np.prod(data["observed"].shape))
             key = (base, tuple(sorted(layers)))
@@ -656,6 +661,8 @@ def fit(
                 steps += more
             if 2.0 * cost / m_data <= variance_floor and not final and round_over is not None:
                 round_over.set()  # below the floor: no other candidate of this round can beat it by the margin
+            if not final and search_over.is_set():
+                return None  # a straggler of a finished round (see _gather_round): its result is not used
             k = part.size
             # the residual variance is floored at the dtype's rounding level: below it, a better fit only
             # fits rounding noise and must not buy a layer
@@ -667,10 +674,13 @@ def fit(
                 history.append((time.perf_counter() - t_start, cost, cand.label + " (all samples)"))
                 say(f"{cand.label + ' (all samples)':40s} cost {cost:.4g}  {steps} steps  {cand.seconds:.1f} s")
                 return cand
-            seen[key] = cand
-            fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
-                               start=v_start)
-            history.append((time.perf_counter() - t_start, cost, cand.label))
+            with record_lock:
+                if search_over.is_set():
+                    return None
+                seen[key] = cand
+                fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
+                                   start=v_start)
+                history.append((time.perf_counter() - t_start, cost, cand.label))
             say(f"{cand.label:40s} cost {cost:.4g}  BIC {bic:.1f}  {steps} steps  {cand.seconds:.1f} s")
             return cand
 
@@ -685,9 +695,8 @@ def fit(
                          for a in ANISOTROPY_STARTS] if multistart else [{}])
         emitting = bool(np.any(est["_emission_estimate"] > 0))  # unlit pixels that are not black
         pool = ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 2)))
-        # layer rounds: set when a candidate reaches the floor, which ends the round's other solves (the
-        # bases always run to the end: a metal must beat the dielectric by the margin)
-        round_over: Optional[threading.Event] = None
+        # each layer round has an event, set when a candidate reaches the floor, which ends the round's other
+        # solves (the bases always run to the end: a metal must beat the dielectric by the margin)
         if structure == "auto":
             # anisotropy is part of each base (an isotropic truth ends on its bound 0 and is dropped
             # below), and so is emission when unlit pixels glow
@@ -707,15 +716,16 @@ def fit(
             # look like a dielectric, but a base BASE_RATIO times worse than the other is not that)
             parents = [c for c in parents if c.cost <= BASE_RATIO * parents[0].cost or c is parents[0]]
             while 2.0 * best.cost / arrays_search["observed"].size > variance_floor:
-                round_over = threading.Event()
+                over = threading.Event()
                 jobs = []
                 for parent in parents:
                     warm = values_of((parent.base, tuple(sorted(parent.layers))))
                     jobs += [(parent, layer, warm) for layer in LAYERS
                              if layer not in parent.layers and (layer != "emission" or emitting)]
-                trials = list(pool.map(
-                    lambda job: run_candidate(job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
-                                              _layer_starts(job[1]) if multistart else [{}]), jobs))
+                futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
+                                       _layer_starts(job[1]) if multistart else [{}], round_over=over)
+                           for job in jobs]
+                trials = _gather_round(futures, over)
                 trials = [c for c in trials if c is not None]  # None: skipped once the round was over
                 # a layer must also lower the cost by LAYER_MIN_GAIN: with noise, a warm-started layer's
                 # longer solve alone can buy the BIC's margin
@@ -737,7 +747,10 @@ def fit(
                     starts = [dict(a, **c) for a in starts for c in LAYER_STARTS[layer]]
             best = run_candidate(base, layers, start, starts, from_data=True)
 
-        pool.shutdown()
+        with record_lock:
+            search_over.set()
+            candidates = list(seen.values())
+        pool.shutdown(wait=False, cancel_futures=True)
         key = (best.base, tuple(sorted(best.layers)))
         m_search = int(arrays_search["observed"].size)
         # refine the chosen structure on every sample, from the search's values -- unless the subset
@@ -901,7 +914,7 @@ def fit(
     metrics, per_image = _metrics(samples, obs, pred)
     wall = time.perf_counter() - t_start
     result = FitResult(
-        material=material, structure=structure_of(values), candidate=best, candidates=list(seen.values()),
+        material=material, structure=structure_of(values), candidate=best, candidates=candidates,
         free=free_out, frozen=f["frozen_why"], disabled=tuple(sorted(off)), undetermined=undetermined,
         std_errors=std, correlations=correlations, metrics=metrics, per_image=per_image,
         samples_used=len(samples), samples_dropped=samples.dropped.as_dict(), solver=solver,
@@ -910,6 +923,19 @@ def fit(
     )
     material.fit = result.fit_section()
     return result
+
+
+def _gather_round(futures, over: threading.Event, poll: float = 0.05) -> list:
+    """The results of a layer round's candidates (futures), in their order.  Once one of them fits below
+    the floor (``over`` set) the round is decided: candidates that have not started are cancelled, and
+    ones still running (compiling) are not waited for -- an XLA compile cannot be interrupted, so such a
+    straggler finishes in its thread, overlapping the refine, and records nothing."""
+    pending = set(futures)
+    while pending and not over.is_set():
+        _, pending = wait(pending, timeout=poll, return_when=FIRST_COMPLETED)
+    for fut in pending:
+        fut.cancel()
+    return [fut.result() for fut in futures if fut.done() and not fut.cancelled()]
 
 
 def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: np.ndarray) -> bool:

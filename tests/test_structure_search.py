@@ -61,3 +61,35 @@ def test_noisy_metal_gains_no_layer(tmp_path):
     labels = [c.label for c in r.candidates]
     assert r.candidate.label == "metal", labels
     assert any("+thin_film" in l for l in labels)  # the layers were tried, and refused
+
+
+def test_a_decided_round_does_not_wait_for_stragglers():
+    """Once a candidate reaches the floor (the round's event is set), candidates still running are not
+    waited for; the finished ones are returned."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from openpbr_fit._fit import _gather_round
+
+    over, release, started = threading.Event(), threading.Event(), threading.Event()
+
+    def straggler():
+        started.set()
+        release.wait(30)  # "compiling" until the test releases it
+        return "straggler"
+
+    def floor_reached():
+        started.wait(30)
+        over.set()
+        return "floor"
+
+    pool = ThreadPoolExecutor(max_workers=2)
+    try:
+        futures = [pool.submit(straggler), pool.submit(floor_reached)]
+        got = _gather_round(futures, over, poll=0.01)
+        assert got == ["floor"]
+        assert not futures[0].done()  # returned while the straggler still runs
+    finally:
+        release.set()
+        pool.shutdown(wait=True)
+    assert futures[0].result() == "straggler"
