@@ -24,8 +24,9 @@ Sweeps: samples 10³, 10⁴, 10⁵, 10⁶ for a dielectric (plastic-like) materi
 structures from ``dielectric`` to ``dielectric+anisotropic+coat+fuzz+thin_film`` at 5000 samples (one
 solve stage).  ``--no-million-fit`` skips the fit above ``FIT_LIMIT`` samples (only the iteration
 timing runs there; the fit time is then estimated as the iterations of the 10⁵ refinement times the
-measured iteration).  The fitter does not chunk over samples: at 10⁶ samples one float32 iteration
-held about 1.5 GB on the development machine.
+measured iteration).  Above ``2 * _fit.CHUNK_SAMPLES`` samples the fitter's LM sums its normal
+equations over chunks of ``CHUNK_SAMPLES`` samples (before it did not chunk, and at 10⁶ samples one
+float32 iteration held about 1.4 GB); the iteration timing does the same.
 
 Writes DIR/scaling.md, DIR/scaling.csv, DIR/scaling.png and the README section ``scaling`` (not with
 --quick).
@@ -188,7 +189,13 @@ def child(cfg: Dict[str, Any]) -> Dict[str, Any]:
                                 exposure=jnp.asarray(samples.exposure, jdt), observed=jnp.asarray(obs, jdt),
                                 weight=jnp.asarray(_fit._weights(obs), jdt))
         u = part.pack(v, dtype=jdt)
-        step = eqx.filter_jit(lambda p, y: _solvers._normal_equations(lambda a, b: (p(a), None), y, None)[1:4])
+        m = int(np.prod(problem.observed.shape))
+        if problem.chunks > 1:  # as the fitter's LM does above 2 * CHUNK_SAMPLES samples
+            step = eqx.filter_jit(lambda p, y: _solvers._normal_equations_chunked(
+                lambda a, b: (p(a, b), None), y, p.chunks, m)[1:4])
+        else:
+            step = eqx.filter_jit(lambda p, y: _solvers._normal_equations(lambda a, b: (p(a), None), y, None)[1:4])
+        out["chunks"] = problem.chunks
         forward = eqx.filter_jit(lambda p, y: p(y))
 
         def timed(fn, reps):
@@ -237,7 +244,7 @@ def run_child(cfg: Dict[str, Any]) -> Dict[str, Any]:
 COLUMNS = ["sweep", "structure", "samples", "free_parameters", "fit_cold_s", "fit_warm_s", "compile_s",
            "fit_reported_compile_s", "iterations", "search_iterations", "solve_s", "per_iteration_s", "converged",
            "rel_rmse", "max_param_error", "step_s", "step_compile_s", "forward_s", "rss_import_mb", "rss_data_mb",
-           "rss_fit_mb", "rss_step_mb", "process_s", "error"]
+           "rss_fit_mb", "rss_step_mb", "chunks", "process_s", "error"]
 
 
 def fmt(x, digits: int = 3) -> str:
@@ -340,6 +347,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool) -> None:
+    from openpbr_fit import _fit  # here, after the children: the parent's memory is not measured
+
     out.mkdir(parents=True, exist_ok=True)
     suffix = "_quick" if args.quick else ""
     with open(out / f"{NAME}{suffix}.csv", "w", newline="") as fh:
@@ -356,7 +365,8 @@ def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool
              f"`opf.fit(samples, structure=..., multistart=False)` called once cold and again warm (compile = "
              f"cold − warm wall time; warm: the fastest of 3 calls up to 20000 samples); one LM iteration = "
              f"`_solvers._normal_equations` on all samples (residual, forward-mode "
-             f"Jacobian, JᵀJ, Jᵀr); peak memory = the process's `ru_maxrss`. Plot: "
+             f"Jacobian, JᵀJ, Jᵀr), summed over chunks of {_fit.CHUNK_SAMPLES} samples above "
+             f"{2 * _fit.CHUNK_SAMPLES} as in the fitter; peak memory = the process's `ru_maxrss`. Plot: "
              f"`experiments/results/{NAME}.png`.\n",
              "Against the number of samples (dielectric):\n",
              "| samples | free | fit cold s | fit warm s | compile s | iterations (search + all) | s / iteration "
@@ -401,8 +411,12 @@ def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool
         notes.append("Above the noise level (a local minimum from the single start, multistart=False): "
                      + ", ".join(f"{r['structure']} at {r['samples']} samples (relative RMSE {r['rel_rmse']:.2g})"
                                  for r in worse) + "; their iteration counts are those of that descent.")
-    notes.append("The fitter does not chunk: `_solvers._normal_equations` forms the whole P × 3N forward-mode "
-                 "Jacobian in one vmapped `jvp` before JᵀJ, so its memory grows like P·N.")
+    chunked = [r for r in samples_rows if (r.get("chunks") or 1) > 1]
+    notes.append(f"Above {2 * _fit.CHUNK_SAMPLES} samples the LM's normal equations are summed over chunks of "
+                 f"{_fit.CHUNK_SAMPLES} samples (one `lax.scan`; "
+                 + (", ".join(f"{r['samples']} samples: {r['chunks']} chunks" for r in chunked) or "no row here")
+                 + "), so the forward-mode Jacobian's working memory is that of one chunk; below that, one vmapped "
+                   "`jvp` forms the whole P × 3N Jacobian.")
     big = [r for r in samples_rows if not r.get("fit")]
     ref = next((r for r in reversed(samples_rows) if r.get("iterations") and r["samples"] > 6000), None)
     for r in big:

@@ -101,6 +101,10 @@ chosen structure is then refined on all samples from the search's result (coarse
 REFINE_BELOW = 1e-5
 """The search's subset fit is not refined on all samples when it already reaches this relative RMSE on
 all of them (noise-free data fitted exactly: more samples cannot move it by anything that matters)."""
+CHUNK_SAMPLES = 131072
+"""Above twice this many samples the LM's normal equations JᵀJ and Jᵀr are summed over chunks of this
+many samples (a ``lax.scan``), so that the forward-mode Jacobian's working memory stays that of one
+chunk (it grows like P·N otherwise)."""
 SCREEN_STEPS = 8
 """Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
 twice as many more, and only the lowest-cost one goes on to convergence (successive halving)."""
@@ -141,7 +145,34 @@ class _Problem(eqx.Module):
         return predicted(samples, lambda wo, wi: evaluate_bsdf(values, wo, wi, s), emission)
 
     def __call__(self, u, args=None):
+        """Weighted residuals (N, 3); with ``args`` an integer chunk index (traced), those of that chunk
+        of :attr:`chunk_size` samples only (see :meth:`chunk`)."""
+        if args is not None:
+            return self.chunk(args).__call__(u)
         return (self.predict(self.values(u)) - self.observed) * self.weight
+
+    @property
+    def chunk_size(self) -> int:
+        """Samples per chunk of the solver's normal equations: all of them up to 2·CHUNK_SAMPLES, else
+        CHUNK_SAMPLES (decided from the static shape, at trace time)."""
+        n = self.observed.shape[0]
+        return n if n <= 2 * CHUNK_SAMPLES else CHUNK_SAMPLES
+
+    @property
+    def chunks(self) -> int:
+        return -(-self.observed.shape[0] // self.chunk_size)
+
+    def chunk(self, i) -> "_Problem":
+        """The problem restricted to chunk ``i`` (a traced index) of :attr:`chunk_size` samples.  The
+        last chunk is the last chunk_size samples, with the weight of those that the chunk before it
+        already holds set to 0, so that every sample counts once."""
+        n, c = self.observed.shape[0], self.chunk_size
+        start = jnp.minimum(i * c, n - c)
+        take = lambda a: jax.lax.dynamic_slice_in_dim(a, start, c, axis=0)  # noqa: E731
+        fresh = (start + jnp.arange(c)) >= i * c
+        weight = jnp.where(fresh[:, None], take(self.weight), jnp.zeros((), self.weight.dtype))
+        return _Problem(self.partition, self.structure, take(self.wo), take(self.wi), take(self.illuminance),
+                        take(self.exposure), take(self.observed), weight)
 
 
 @dataclass(frozen=True)
@@ -158,7 +189,8 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
     (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
-                lambda_init=damping, box=problem.partition.box(u0.dtype))
+                lambda_init=damping, box=problem.partition.box(u0.dtype),
+                chunks=problem.chunks if problem.chunks > 1 else None)
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
         return sol.value, sol.stats["cost"], sol.result, sol.stats["num_steps"], sol.stats["jtj"], sol.stats["lambda"]
     r = problem(sol.value)

@@ -68,6 +68,29 @@ def _normal_equations(fn, y, args):
     return r, 0.5 * jnp.sum(r * r), jtj, jtr, aux
 
 
+def _normal_equations_chunked(fn, y, chunks: int, m: int):
+    """:func:`_normal_equations` summed over ``chunks`` chunks of the residual (one ``lax.scan``).
+
+    ``fn(y, i)`` gives the residuals of chunk ``i``, all chunks of one size; the full residual of
+    length ``m`` is the chunks in order, where the last one may overlap the one before it (its
+    overlapping part must then be 0, and is left out here).  Only one chunk's Jacobian exists at a time.
+    """
+    p = y.shape[0]
+
+    def body(carry, i):
+        jtj, jtr, cost = carry
+        r_i, cost_i, jtj_i, jtr_i, aux_i = _normal_equations(fn, y, i)
+        return (jtj + jtj_i, jtr + jtr_i, cost + cost_i), (r_i, aux_i)
+
+    zero = (jnp.zeros((p, p), y.dtype), jnp.zeros((p,), y.dtype), jnp.zeros((), y.dtype))
+    (jtj, jtr, cost), (rs, auxs) = jax.lax.scan(body, zero, jnp.arange(chunks))
+    size = rs.shape[1]
+    tail = m - (chunks - 1) * size  # the last chunk's entries that no other chunk holds
+    r = jnp.concatenate([jnp.ravel(rs[:-1]), rs[-1, size - tail:]])
+    aux = jax.tree_util.tree_map(lambda a: a[-1], auxs)
+    return r, cost, jtj, jtr, aux
+
+
 class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     """Levenberg–Marquardt on the normal equations with Cholesky (see the module docstring).
 
@@ -128,7 +151,12 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         first = ~jnp.isfinite(state.cost)
         # One forward-mode pass gives the trial residual and its Jacobian; on a rejected step the
         # Jacobian is wasted, which is rare with Nielsen's damping and keeps a single trace.
-        r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations(fn, y_try, args)
+        chunks = (options or {}).get("chunks")
+        if chunks:  # the residual comes in chunks: fn(y, i) (see ``solve``)
+            r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations_chunked(
+                fn, y_try, chunks, state.residual.shape[0])
+        else:
+            r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations(fn, y_try, args)
         predicted = -(delta @ state.jtr) - 0.5 * (delta @ (state.jtj @ delta))
         actual = state.cost - cost_try
         rho = actual / jnp.where(predicted > 0, predicted, jnp.asarray(1.0, dtype))
@@ -192,14 +220,16 @@ def make_solver(name: str = "lm", rtol: float = 1e-6, atol: float = 1e-8):
 
 
 def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, rtol: float = 1e-6,
-          atol: float = 1e-8, step_budget=None, lambda_init=None, box=None):
+          atol: float = 1e-8, step_budget=None, lambda_init=None, box=None, chunks=None):
     """Minimise ½‖residual_fn(y, args)‖² from y0 with the named solver; returns the optimistix Solution.
 
     ``residual_fn(y, args) -> r`` (any shape).  Does not raise when the solver fails; inspect
     ``solution.result`` (``optimistix.RESULTS.successful`` or not).  ``lm`` only, both may be traced
     values (changing them does not recompile): ``step_budget`` ends the solve after that many steps,
     below ``max_steps``; ``lambda_init`` replaces the solver's initial damping; ``box = (lo, hi)``
-    keeps every iterate within those limits (projected steps).
+    keeps every iterate within those limits (projected steps); ``chunks`` (a Python int) sums the
+    normal equations over that many chunks of the residual, ``residual_fn(y, i)`` giving chunk ``i``
+    (then ``args`` must be None; ``residual_fn(y, None)`` is still the whole residual).
     """
     opt = make_solver(solver, rtol=rtol, atol=atol)
     if isinstance(opt, optx.AbstractMinimiser):
@@ -210,7 +240,7 @@ def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, 
         return optx.minimise(objective, opt, y0, args, max_steps=max_steps, throw=False)
     options = None
     if solver == "lm":
-        options = {k: v for k, v in (("step_budget", step_budget), ("lambda_init", lambda_init), ("box", box))
-                   if v is not None}
+        options = {k: v for k, v in (("step_budget", step_budget), ("lambda_init", lambda_init), ("box", box),
+                                     ("chunks", chunks)) if v is not None}
     return optx.least_squares(residual_fn, opt, y0, args, options, max_steps=max_steps, throw=False)
 
