@@ -30,6 +30,11 @@ candidate starts from several points (``specular_roughness`` for the bases, the 
 fuzz's roughness, the film's thickness and IOR); each start runs ``SCREEN_STEPS`` steps and only
 the best goes on to convergence.
 
+Large captures: above ``2 * CHUNK_SAMPLES`` samples the LM's normal equations are summed over chunks of
+``CHUNK_SAMPLES`` samples, so the forward-mode Jacobian's memory is that of one chunk.  Compiled solves
+are kept on disk by :mod:`openpbr_fit._aot` once :func:`openpbr_fit.enable_compilation_cache` is on
+(the CLI turns it on unless ``--no-cache``).
+
 Parameters a reflection-only capture cannot determine are never invented: transmission,
 subsurface, opacity and the thin-walled flag keep their given (default) values and are
 reported as undetermined; free parameters whose Gauss–Newton standard error spans most of
