@@ -45,6 +45,10 @@ _SPANS: list = []
 """(start, end, 'build'|'load') of every build and load, perf_counter seconds (see :func:`spans`)."""
 FORMAT = 3
 """Bumped when the layout of an entry changes."""
+MAX_BYTES = 1 << 30
+"""The store keeps at most this many bytes of entries: after a write, the least recently used ones
+(by modification time, refreshed on every load) are removed down to 3/4 of it (entries of an older
+version of the package are never used again and go first)."""
 
 
 def enable(folder) -> Path:
@@ -181,6 +185,10 @@ class CachedJit:
                 _prepare_backend()
                 compiled = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
             _SPANS.append((t0, time.perf_counter(), "load"))
+            try:
+                os.utime(path)  # recently used: evicted last
+            except OSError:
+                pass
             return _Entry(compiled, skeleton)
         except Exception:  # a stale or damaged entry: rebuilt and replaced below
             return None
@@ -205,6 +213,8 @@ class CachedJit:
                 os.unlink(tmp)
             except OSError:
                 pass
+            return
+        _evict(path.parent, MAX_BYTES)
 
     def __call__(self, *args, **kwargs):
         store = _FOLDER
@@ -249,6 +259,26 @@ class _Slot:
 
     def __reduce__(self):
         return (_Slot, (self.index,))
+
+
+def _evict(folder: Path, limit: int) -> None:
+    """Remove the least recently used entries while the folder holds more than ``limit`` bytes."""
+    try:
+        entries = [(e.stat().st_mtime, e.stat().st_size, e.path) for e in os.scandir(folder)
+                   if e.is_file() and e.name.endswith(".exe")]
+    except OSError:
+        return
+    total = sum(size for _, size, _ in entries)
+    if total <= limit:
+        return
+    for _, size, name in sorted(entries):
+        try:
+            os.unlink(name)
+        except OSError:
+            continue
+        total -= size
+        if total <= 0.75 * limit:
+            break
 
 
 def _count_slots(tree) -> int:

@@ -179,3 +179,19 @@ def test_builds_never_come_from_jax_persistent_cache(tmp_path, store):
     # built once each in the first run; later runs load both (a broken entry would be rebuilt)
     assert [proc.stdout.splitlines()[1] for proc in runs] == ["traced 2", "traced 0", "traced 0"]
     assert len(list((tmp_path / "c" / "exe").glob("*.exe"))) == 2
+
+
+def test_least_recently_used_entries_are_evicted(store, monkeypatch):
+    f = _aot.CachedJit(_solve)
+    b = np.ones(3, dtype=np.float32)
+    for s in (1.0, 2.0):
+        f(np.eye(3, dtype=np.float32), b, s)
+    sizes = {p.name: p.stat().st_size for p in store.glob("*.exe")}
+    assert len(sizes) == 2
+    old = min(store.glob("*.exe"), key=lambda p: p.stat().st_mtime)
+    os.utime(old, (1.0, 1.0))  # the oldest by far
+    # three entries exceed the limit, and eviction goes down to 3/4 of it: two entries remain
+    monkeypatch.setattr(_aot, "MAX_BYTES", int(1.4 * sum(sizes.values())))
+    f(np.eye(3, dtype=np.float32), b, 3.0)
+    left = {p.name for p in store.glob("*.exe")}
+    assert old.name not in left and len(left) == 2
