@@ -625,17 +625,17 @@ def fit(
 
         def fit_candidate(base: str, layers: Tuple[str, ...], warm: Mapping[str, Any], starts: Sequence[Dict],
                           from_data: bool = False, data=None, final: bool = False, u_start=None,
-                          round_over: Optional[threading.Event] = None):
-            """One candidate structure; ``round_over``: the event of its layer round (None for the bases and
-            the final refine), set once a candidate of the round fits below the floor."""
+                          round_over: Optional[_Seat] = None):
+            """One candidate structure; ``round_over``: its seat in its layer round (None for the bases and
+            the final refine; see :class:`_Round`)."""
             data = arrays_search if data is None else data
             m_data = int(np.prod(data["observed"].shape))
             key = (base, tuple(sorted(layers)))
             if key in seen and not final:
                 return seen[key]
             if not final and round_over is not None and round_over.is_set():
-                # another candidate of this round already fits below the floor: not even compiled
-                say(f"{'+'.join((base,) + tuple(layers)):40s} skipped: a candidate of this round reached the floor")
+                # a candidate queued before it already fits below the floor: not even compiled
+                say(f"{'+'.join((base,) + tuple(layers)):40s} skipped: a candidate queued before it reached the floor")
                 return None
             t0 = time.perf_counter()
             values0 = _layer_values(base, layers, warm, est, from_data=from_data and colours_from_data)
@@ -732,8 +732,8 @@ def fit(
                          for a in ANISOTROPY_STARTS] if multistart else [{}])
         emitting = bool(np.any(est["_emission_estimate"] > 0))  # unlit pixels that are not black
         pool = ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 2)))
-        # each layer round has an event, set when a candidate reaches the floor, which ends the round's other
-        # solves (the bases always run to the end: a metal must beat the dielectric by the margin)
+        # in a layer round the first candidate (in queue order) that reaches the floor ends the later ones'
+        # solves (see _Round; the bases always run to the end: a metal must beat the dielectric by the margin)
         if structure == "auto":
             # anisotropy is part of each base (an isotropic truth ends on its bound 0 and is dropped
             # below), and so is emission when unlit pixels glow
@@ -753,16 +753,16 @@ def fit(
             # look like a dielectric, but a base BASE_RATIO times worse than the other is not that)
             parents = [c for c in parents if c.cost <= BASE_RATIO * parents[0].cost or c is parents[0]]
             while 2.0 * best.cost / arrays_search["observed"].size > variance_floor:
-                over = threading.Event()
                 jobs = []
                 for parent in parents:
                     warm = values_of((parent.base, tuple(sorted(parent.layers))))
                     jobs += [(parent, layer, warm) for layer in LAYERS
                              if layer not in parent.layers and (layer != "emission" or emitting)]
+                rnd = _Round(len(jobs))
                 futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
-                                       _layer_starts(job[1]) if multistart else [{}], round_over=over)
-                           for job in jobs]
-                trials = _gather_round(futures, over)
+                                       _layer_starts(job[1]) if multistart else [{}], round_over=rnd.seat(j))
+                           for j, job in enumerate(jobs)]
+                trials = _gather_round(futures, rnd)
                 trials = [c for c in trials if c is not None]  # None: skipped once the round was over
                 # a layer must also lower the cost by LAYER_MIN_GAIN: with noise, a warm-started layer's
                 # longer solve alone can buy the BIC's margin
@@ -962,17 +962,64 @@ def fit(
     return result
 
 
-def _gather_round(futures, over: threading.Event, poll: float = 0.05) -> list:
-    """The results of a layer round's candidates (futures), in their order.  Once one of them fits below
-    the floor (``over`` set) the round is decided: candidates that have not started are cancelled, and
-    ones still running (compiling) are not waited for -- an XLA compile cannot be interrupted, so such a
-    straggler finishes in its thread, overlapping the refine, and records nothing."""
-    pending = set(futures)
-    while pending and not over.is_set():
-        _, pending = wait(pending, timeout=poll, return_when=FIRST_COMPLETED)
-    for fut in pending:
+class _Round:
+    """Which candidates of a layer round, by queue position, fit below the floor.
+
+    The first candidate in queue order that reaches the floor decides the round: a candidate queued
+    after it is skipped before it starts and stopped between solver pieces (it is not considered), while
+    the ones queued before it run to their end, never stopped.  Whether each of those reaches the floor
+    is therefore fixed, and so is the outcome: it does not depend on which thread happened to be faster."""
+
+    def __init__(self, n: int):
+        self._reached = [False] * n
+        self._lock = threading.Lock()
+
+    def seat(self, j: int) -> "_Seat":
+        return _Seat(self, j)
+
+    def reached_before(self, j: int) -> bool:
+        with self._lock:
+            return any(self._reached[:j])
+
+    def mark(self, j: int) -> None:
+        with self._lock:
+            self._reached[j] = True
+
+    def first(self) -> Optional[int]:
+        with self._lock:
+            return next((j for j, r in enumerate(self._reached) if r), None)
+
+
+@dataclass(frozen=True)
+class _Seat:
+    """A candidate's view of its round, like a ``threading.Event``: ``is_set()`` once a candidate queued
+    before it reached the floor, ``set()`` when it reaches the floor itself."""
+
+    round: _Round
+    index: int
+
+    def is_set(self) -> bool:
+        return self.round.reached_before(self.index)
+
+    def set(self) -> None:
+        self.round.mark(self.index)
+
+
+def _gather_round(futures, rnd: _Round, poll: float = 0.05) -> list:
+    """The results of a layer round's candidates (futures, in queue order; see :class:`_Round`).  Once the
+    first candidate that reached the floor and every one before it have finished, the round is decided:
+    later candidates that have not started are cancelled, and later ones still running (compiling) are
+    not waited for -- an XLA compile cannot be interrupted, so such a straggler finishes in its thread,
+    overlapping the refine, and records nothing."""
+    while True:
+        first = rnd.first()
+        keep = futures if first is None else futures[:first + 1]
+        if all(fut.done() for fut in keep):
+            break
+        wait([fut for fut in keep if not fut.done()], timeout=poll, return_when=FIRST_COMPLETED)
+    for fut in futures[len(keep):]:
         fut.cancel()
-    return [fut.result() for fut in futures if fut.done() and not fut.cancelled()]
+    return [fut.result() for fut in keep if not fut.cancelled()]
 
 
 def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: np.ndarray) -> bool:

@@ -63,33 +63,58 @@ def test_noisy_metal_gains_no_layer(tmp_path):
     assert any("+thin_film" in l for l in labels)  # the layers were tried, and refused
 
 
-def test_a_decided_round_does_not_wait_for_stragglers():
-    """Once a candidate reaches the floor (the round's event is set), candidates still running are not
-    waited for; the finished ones are returned."""
+def test_a_decided_round_does_not_wait_for_later_stragglers():
+    """Once a candidate reaches the floor, candidates queued after it that still run are not waited for,
+    while the ones queued before it are (the outcome does not depend on thread timing)."""
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
-    from openpbr_fit._fit import _gather_round
+    from openpbr_fit._fit import _gather_round, _Round
 
-    over, release, started = threading.Event(), threading.Event(), threading.Event()
+    release, started = threading.Event(), threading.Event()
+    rnd = _Round(2)
 
-    def straggler():
+    def floor_reached(seat):
+        started.wait(30)
+        seat.set()
+        return "floor"
+
+    def straggler(seat):
         started.set()
         release.wait(30)  # "compiling" until the test releases it
-        return "straggler"
-
-    def floor_reached():
-        started.wait(30)
-        over.set()
-        return "floor"
+        return "straggler" if not seat.is_set() else "straggler (told the round is over)"
 
     pool = ThreadPoolExecutor(max_workers=2)
     try:
-        futures = [pool.submit(straggler), pool.submit(floor_reached)]
-        got = _gather_round(futures, over, poll=0.01)
+        futures = [pool.submit(floor_reached, rnd.seat(0)), pool.submit(straggler, rnd.seat(1))]
+        got = _gather_round(futures, rnd, poll=0.01)
         assert got == ["floor"]
-        assert not futures[0].done()  # returned while the straggler still runs
+        assert not futures[1].done()  # returned while the later straggler still runs
     finally:
         release.set()
         pool.shutdown(wait=True)
-    assert futures[0].result() == "straggler"
+    assert futures[1].result() == "straggler (told the round is over)"
+
+
+def test_a_decided_round_waits_for_earlier_candidates():
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from openpbr_fit._fit import _gather_round, _Round
+
+    release = threading.Event()
+    rnd = _Round(2)
+
+    def earlier(seat):
+        release.wait(30)
+        return "earlier" if not seat.is_set() else "wrongly stopped"
+
+    def floor_reached(seat):
+        seat.set()
+        release.set()  # the earlier candidate finishes only after this one reached the floor
+        return "floor"
+
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        futures = [pool.submit(earlier, rnd.seat(0)), pool.submit(floor_reached, rnd.seat(1))]
+        got = _gather_round(futures, rnd, poll=0.01)
+    assert got == ["earlier", "floor"]
