@@ -539,3 +539,33 @@ def test_values_and_derivatives_finite(x64):
         ii = jnp.asarray(np.tile(wi, (len(params), 1)), dtype)
         for a in _LOBES_D(pp, oo, ii):
             assert a.dtype == dtype and np.all(np.isfinite(np.asarray(a))), np.asarray(a)
+
+
+def test_float32_cos_sin_accuracy_and_derivative():
+    """The film's phase factor uses _safe.cos_sin (a float32 range reduction and polynomials): within
+    2e-7 of float64 cos/sin over the phases a film can have (and far beyond), exact derivative rule."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from openpbr_fit._lobes._safe import cos_sin
+
+    rng = np.random.default_rng(7)
+    x32 = np.concatenate([np.linspace(-10.0, 10.0, 20001), rng.uniform(-1e5, 1e5, 200000),
+                          np.arange(-64, 65) * (np.pi / 4)]).astype(np.float32)
+    c, s = jax.jit(cos_sin)(jnp.asarray(x32))
+    x64 = x32.astype(np.float64)  # the float32 argument, exactly
+    assert np.max(np.abs(np.asarray(c, np.float64) - np.cos(x64))) < 2e-7
+    assert np.max(np.abs(np.asarray(s, np.float64) - np.sin(x64))) < 2e-7
+    # derivatives: d cos = -sin, d sin = cos
+    dc = jax.vmap(jax.grad(lambda t: cos_sin(t)[0]))(jnp.asarray(x32[:2000]))
+    ds = jax.vmap(jax.grad(lambda t: cos_sin(t)[1]))(jnp.asarray(x32[:2000]))
+    np.testing.assert_allclose(np.asarray(dc), -np.asarray(s[:2000]), rtol=0, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(ds), np.asarray(c[:2000]), rtol=0, atol=1e-7)
+    # huge arguments stay bounded and finite
+    big = jax.jit(cos_sin)(jnp.asarray([1e9, -3e12, 3.4e38], jnp.float32))
+    assert all(np.all(np.isfinite(np.asarray(v))) and np.all(np.abs(np.asarray(v)) <= 1.0 + 1e-6) for v in big)
+    # float64 arguments use jnp.cos / jnp.sin exactly
+    with jax.enable_x64(True):
+        c64, s64 = cos_sin(jnp.asarray(x64[:1000]))
+        np.testing.assert_array_equal(np.asarray(c64), np.cos(x64[:1000]))

@@ -7,12 +7,14 @@ operation rather than the result afterwards, so no NaN reaches a derivative.
 Performance helpers (they change how derivatives are computed, not what): :func:`jvp_by_partials` (forward-mode
 derivatives of an element-wise lobe from its few per-input partials instead of a P-wide tangent through every
 primitive), :func:`materialise` and :func:`materialise_primal` (values XLA must not recompute per Jacobian
-column).  :func:`dot` avoids small reductions, which XLA CPU runs as separate, slow fusions.
+column).  :func:`dot` avoids small reductions, which XLA CPU runs as separate, slow fusions; :func:`cos_sin`
+replaces XLA CPU's slow float32 cos / sin.
 """
 
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -52,6 +54,64 @@ def normalize(v, eps: float = 1e-20):
     ok = n2 > eps
     inv = jnp.where(ok, 1.0 / jnp.sqrt(jnp.where(ok, n2, 1.0)), 0.0)
     return v * inv[..., None]
+
+
+# pi/2 split into three parts whose leading ones have few significant bits, so that k * part is exact in
+# float32 for the multiples k of the range reduction (Cody-Waite; the split of Moshier's Cephes sinf, doubled).
+_PIO2_PARTS = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+# Polynomials of sin and cos on [-pi/4, pi/4] in z = r^2, highest power first: Cephes sinf / cosf minimax
+# coefficients (S. L. Moshier, Cephes Math Library; relative error about 1 float32 ulp).
+_SIN_POLY = (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1)
+_COS_POLY = (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2)
+
+
+def _horner(coefficients, z):
+    """Polynomial in z with the given coefficients, highest power first."""
+    acc = coefficients[0]
+    for c in coefficients[1:]:
+        acc = acc * z + c
+    return acc
+
+
+@jax.custom_jvp
+def cos_sin(x):
+    """(cos x, sin x), element-wise.
+
+    float32: one shared range reduction x = k pi/2 + r (|r| <= pi/4) and two short polynomials, with the
+    quadrant k mod 4 selecting and signing them -- a few multiply-adds, where XLA CPU evaluates ``jnp.cos``
+    and ``jnp.sin`` separately and several times slower (the thin film's phase factor is the most expensive
+    part of the evaluated BSDF).  Error about 1.5 ulp (9e-8 absolute, against 3e-8 for ``jnp.sin``) for |x| up
+    to 10^5 at least; for huge |x| (> ~10^7, where the float32 argument itself is uncertain by more than a
+    radian) the reduced argument is clamped to [-pi/2, pi/2] so that the values stay within about [-1, 1].  Other
+    dtypes: ``jnp.cos``, ``jnp.sin``.
+    Derivative: d cos = -sin dx, d sin = cos dx from the same values.
+    """
+    if jnp.result_type(x) != jnp.float32:
+        return jnp.cos(x), jnp.sin(x)
+    k = jnp.round(x * (2.0 / math.pi))
+    r = x
+    for part in _PIO2_PARTS:
+        r = r - k * part
+    # |r| <= pi/4 up to the rounding of k (a little more for large |x|); the clamp binds only where the
+    # reduction fails (huge |x|) and keeps the values bounded there.
+    r = jnp.clip(r, -1.5707964, 1.5707964)
+    z = r * r
+    sin_r = r + r * z * _horner(_SIN_POLY, z)
+    cos_r = 1.0 - 0.5 * z + z * z * _horner(_COS_POLY, z)
+    q = k.astype(jnp.int32)
+    odd = (q & 1) == 1
+    sin_x = jnp.where(odd, cos_r, sin_r)
+    cos_x = jnp.where(odd, sin_r, cos_r)
+    sin_x = jnp.where((q & 2) == 2, -sin_x, sin_x)
+    cos_x = jnp.where(((q + 1) & 2) == 2, -cos_x, cos_x)
+    return cos_x, sin_x
+
+
+@cos_sin.defjvp
+def _cos_sin_jvp(primals, tangents):
+    c, s = cos_sin(primals[0])
+    t = tangents[0]
+    return (c, s), (-s * t, c * t)
 
 
 def lerp(a, b, t):

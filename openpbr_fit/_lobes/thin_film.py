@@ -43,9 +43,10 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 
-from ._safe import safe_sqrt
+from ._safe import cos_sin, materialise, safe_sqrt
 from .fresnel import fresnel_dielectric, metal_fresnel
 
 __all__ = [
@@ -95,6 +96,26 @@ def _csqrt(z_re, z_im):
     im_abs = safe_sqrt(0.5 * (mag - z_re))
     im = jnp.where(z_im < 0.0, -im_abs, im_abs)
     return re, im
+
+
+@jax.custom_jvp
+def _phasor(phi):
+    """(cos phi, sin phi): the phase factor e^{i phi} of the Airy sum.
+
+    Performance only (forward-mode derivatives): the derivative of the Airy sum reads e^{i phi} in many
+    places, and XLA would duplicate the cos / sin into every fusion that reads them (about ten in the
+    partials of the BSDF's film); under jvp they are computed into buffers of their own
+    (:func:`._safe.materialise`) that the tangent reuses (d cos = -sin dphi, d sin = cos dphi).  The plain
+    value is left to fuse, which is faster there.
+    """
+    return cos_sin(phi)
+
+
+@_phasor.defjvp
+def _phasor_jvp(primals, tangents):
+    phi, t = primals[0], tangents[0]
+    c, s = materialise(cos_sin(phi))
+    return (c, s), (-s * t, c * t)
 
 
 def _safe_rdiv(a, b):
@@ -160,7 +181,7 @@ def airy_reflectance(cos_i, n1, n2, n3_re, n3_im, thickness_nm, wavelengths_nm):
     r23_p = _cdiv(n3c2_re - n2c3_re, n3c2_im - n2c3_im, n3c2_re + n2c3_re, n3c2_im + n2c3_im)
 
     phi = (4.0 * math.pi) * n2 * thickness_nm * c2 / wavelengths_nm
-    e_re, e_im = jnp.cos(phi), jnp.sin(phi)
+    e_re, e_im = _phasor(phi)
 
     def one(r12, r23):
         # r = r12 + (1 - r12^2) r23 e / (1 + r12 r23 e)
