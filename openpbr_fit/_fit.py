@@ -153,7 +153,7 @@ class _Problem(eqx.Module):
         """Weighted residuals (N, 3); with ``args`` an integer chunk index (traced), those of that chunk
         of :attr:`chunk_size` samples only (see :meth:`chunk`)."""
         if args is not None:
-            return self.chunk(args).__call__(u)
+            return self.chunk(args)(u)
         return (self.predict(self.values(u)) - self.observed) * self.weight
 
     @property
@@ -195,7 +195,7 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype),
-                chunks=problem.chunks if problem.chunks > 1 else None)
+                chunks=(problem, problem.chunks) if problem.chunks > 1 else None)
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
         return sol.value, sol.stats["cost"], sol.result, sol.stats["num_steps"], sol.stats["jtj"], sol.stats["lambda"]
     r = problem(sol.value)

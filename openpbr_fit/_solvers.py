@@ -152,9 +152,10 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         # One forward-mode pass gives the trial residual and its Jacobian; on a rejected step the
         # Jacobian is wasted, which is rare with Nielsen's damping and keeps a single trace.
         chunks = (options or {}).get("chunks")
-        if chunks:  # the residual comes in chunks: fn(y, i) (see ``solve``)
+        if chunks is not None:  # the residual comes in chunks: (chunk_fn, count), chunk_fn(y, i) (see ``solve``)
+            chunk_fn, count = chunks
             r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations_chunked(
-                fn, y_try, chunks, state.residual.shape[0])
+                lambda y_, i: (chunk_fn(y_, i), None), y_try, count, state.residual.shape[0])
         else:
             r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations(fn, y_try, args)
         predicted = -(delta @ state.jtr) - 0.5 * (delta @ (state.jtj @ delta))
@@ -227,9 +228,9 @@ def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, 
     ``solution.result`` (``optimistix.RESULTS.successful`` or not).  ``lm`` only, both may be traced
     values (changing them does not recompile): ``step_budget`` ends the solve after that many steps,
     below ``max_steps``; ``lambda_init`` replaces the solver's initial damping; ``box = (lo, hi)``
-    keeps every iterate within those limits (projected steps); ``chunks`` (a Python int) sums the
-    normal equations over that many chunks of the residual, ``residual_fn(y, i)`` giving chunk ``i``
-    (then ``args`` must be None; ``residual_fn(y, None)`` is still the whole residual).
+    keeps every iterate within those limits (projected steps); ``chunks = (chunk_fn, count)`` sums the
+    normal equations over ``count`` (a Python int) chunks of the residual, ``chunk_fn(y, i)`` giving
+    chunk ``i`` of ``residual_fn(y, args)`` (the chunks in order; see ``_normal_equations_chunked``).
     """
     opt = make_solver(solver, rtol=rtol, atol=atol)
     if isinstance(opt, optx.AbstractMinimiser):

@@ -50,23 +50,28 @@ def test_chunked_normal_equations_match(problem_parts, monkeypatch):
         assert float(whole[1]) > 0
 
 
-def test_chunked_solve_reaches_the_same_optimum(problem_parts, monkeypatch):
-    truth, free, arrays = problem_parts
+def test_chunked_fit_reaches_the_same_optimum(problem_parts, monkeypatch):
+    """The fitter's own path (opf.fit -> _run -> the LM with chunks) on 1000 samples, whole and in 4 chunks."""
+    samples = opf.load_samples(PLASTIC).subsample(1000)
     store = _aot.folder()
-    _aot.disable()  # fresh traces below; the on-disk key does not see a patched constant
+    _aot.disable()  # the on-disk key does not see a patched constant
+    results = []
+    original = _fit._run.__wrapped__
     try:
-        runs = []
         for chunk in (_fit.CHUNK_SAMPLES, 300):
             monkeypatch.setattr(_fit, "CHUNK_SAMPLES", chunk)
-            problem, u0 = _problem(truth, free, arrays, np.float32)
-            run = eqx.filter_jit(_fit._run.__wrapped__)  # a new trace for each chunk size
-            u, cost, result, steps, jtj, lam = run(problem, u0, jnp.asarray(100), jnp.asarray(1e-3, jnp.float32),
-                                                    "lm", 100, 1e-6, 1e-7)
-            runs.append((np.asarray(u), float(cost), problem.chunks))
+            # a new function object: traced anew (equinox caches its jit by the function)
+            monkeypatch.setattr(_fit, "_run", _aot.CachedJit(lambda *a, **k: original(*a, **k)))
+            calls = []
+            monkeypatch.setattr(_solvers, "_normal_equations_chunked",
+                                lambda *a, _f=_solvers._normal_equations_chunked: calls.append(a[2]) or _f(*a))
+            results.append(opf.fit(samples, structure="dielectric", multistart=False))
+            assert (not calls) if chunk > 1000 else (calls and set(calls) == {4})  # traced with 4 chunks
     finally:
         if store is not None:
             _aot.enable(store)
-    (u1, c1, n1), (u2, c2, n2) = runs
-    assert (n1, n2) == (1, 4)
-    assert c1 < 1e-6 and c2 < 1e-6  # both fit the noise-free capture
-    np.testing.assert_allclose(u2, u1, atol=2e-3)
+    whole, parts = results
+    assert whole.metrics["relative_rmse"] < 1e-4 and parts.metrics["relative_rmse"] < 1e-4
+    for name in ("base_color", "specular_roughness", "specular_ior"):
+        np.testing.assert_allclose(np.asarray(parts.parameters[name]), np.asarray(whole.parameters[name]),
+                                   atol=1e-4)
