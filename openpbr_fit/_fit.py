@@ -619,14 +619,6 @@ def fit(
         record_lock = threading.Lock()
         search_over = threading.Event()  # set when the search has chosen: later candidates record nothing
 
-        def candidate_start(base: str, layers: Tuple[str, ...], warm: Mapping[str, Any], from_data: bool = False):
-            """A candidate's starting values, its free parameters and why the others are held."""
-            values0 = _layer_values(base, layers, warm, est, from_data=from_data and colours_from_data)
-            for k, x in freeze.items():
-                values0[k] = start[k]
-            fr, frozen_why = _free_for(values0, base, free, tuple(freeze))
-            return values0, fr, frozen_why
-
         def run_candidate(*args, **kwargs):
             with jax.enable_x64(dtype == "float64"):  # a thread-local setting: worker threads need it too
                 return fit_candidate(*args, **kwargs)
@@ -642,12 +634,14 @@ def fit(
             if key in seen and not final:
                 return seen[key]
             if not final and round_over is not None and round_over.is_set():
-                # a candidate that beats it whatever it does already fits below the floor: not even compiled
-                say(f"{'+'.join((base,) + tuple(layers)):40s} skipped: a candidate of this round that it cannot "
-                    "beat reached the floor")
+                # a candidate queued before it already fits below the floor: not even compiled
+                say(f"{'+'.join((base,) + tuple(layers)):40s} skipped: a candidate queued before it reached the floor")
                 return None
             t0 = time.perf_counter()
-            values0, fr, frozen_why = candidate_start(base, layers, warm, from_data)
+            values0 = _layer_values(base, layers, warm, est, from_data=from_data and colours_from_data)
+            for k, x in freeze.items():
+                values0[k] = start[k]
+            fr, frozen_why = _free_for(values0, base, free, tuple(freeze))
             s = structure_of(values0)
             if starts == "film grid":
                 starts = _film_starts(_Problem(Partition((), {}), s, **data), values0, jdt)
@@ -738,8 +732,8 @@ def fit(
                          for a in ANISOTROPY_STARTS] if multistart else [{}])
         emitting = bool(np.any(est["_emission_estimate"] > 0))  # unlit pixels that are not black
         pool = ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 2)))
-        # in a layer round a candidate that reaches the floor ends the solves of those it beats whatever they
-        # do (see _Round; the bases always run to the end: a metal must beat the dielectric by the margin)
+        # in a layer round the first candidate (in queue order) that reaches the floor ends the later ones'
+        # solves (see _Round; the bases always run to the end: a metal must beat the dielectric by the margin)
         if structure == "auto":
             # anisotropy is part of each base (an isotropic truth ends on its bound 0 and is dropped
             # below), and so is emission when unlit pixels glow
@@ -764,9 +758,7 @@ def fit(
                     warm = values_of((parent.base, tuple(sorted(parent.layers))))
                     jobs += [(parent, layer, warm) for layer in LAYERS
                              if layer not in parent.layers and (layer != "emission" or emitting)]
-                sizes = [sum(PARAMETERS[n].channels for n in candidate_start(
-                    job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2])[1]) for job in jobs]
-                rnd = _Round(sizes)
+                rnd = _Round(len(jobs))
                 futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
                                        _layer_starts(job[1]) if multistart else [{}], round_over=rnd.seat(j))
                            for j, job in enumerate(jobs)]
@@ -971,69 +963,63 @@ def fit(
 
 
 class _Round:
-    """Which candidates of a layer round fit below the floor, and what that means for the others.
+    """Which candidates of a layer round, by queue position, fit below the floor.
 
-    A candidate that reaches the floor has the floored BIC ``m log(floor) + k log(m)``: no candidate with
-    as many free parameters ``k`` or more, queued after it, can score better (ties go to the earlier one).
-    Such a candidate is *out*: skipped before it starts, stopped between solver pieces, and not
-    considered.  Every other candidate runs to its end, never stopped, so whether it reaches the floor is
-    fixed, and so is the outcome: it does not depend on which thread happened to be faster."""
+    The first candidate in queue order that reaches the floor decides the round: a candidate queued
+    after it is skipped before it starts and stopped between solver pieces (it is not considered), while
+    the ones queued before it run to their end, never stopped.  Whether each of those reaches the floor
+    is therefore fixed, and so is the outcome: it does not depend on which thread happened to be faster."""
 
-    def __init__(self, sizes: Sequence[int]):
-        self.sizes = tuple(sizes)
-        self._reached = [False] * len(self.sizes)
+    def __init__(self, n: int):
+        self._reached = [False] * n
         self._lock = threading.Lock()
 
     def seat(self, j: int) -> "_Seat":
         return _Seat(self, j)
 
-    def _beats(self, i: int, j: int) -> bool:
-        return (self.sizes[i], i) < (self.sizes[j], j)
-
-    def out(self, j: int) -> bool:
-        """Whether a candidate that reached the floor beats candidate j whatever j does."""
+    def reached_before(self, j: int) -> bool:
         with self._lock:
-            return any(r and self._beats(i, j) for i, r in enumerate(self._reached))
+            return any(self._reached[:j])
 
     def mark(self, j: int) -> None:
         with self._lock:
             self._reached[j] = True
 
-    def any_reached(self) -> bool:
+    def first(self) -> Optional[int]:
         with self._lock:
-            return any(self._reached)
+            return next((j for j, r in enumerate(self._reached) if r), None)
 
 
 @dataclass(frozen=True)
 class _Seat:
-    """A candidate's view of its round, like a ``threading.Event``: ``is_set()`` once it is out (see
-    :class:`_Round`), ``set()`` when it reaches the floor itself."""
+    """A candidate's view of its round, like a ``threading.Event``: ``is_set()`` once a candidate queued
+    before it reached the floor, ``set()`` when it reaches the floor itself."""
 
     round: _Round
     index: int
 
     def is_set(self) -> bool:
-        return self.round.out(self.index)
+        return self.round.reached_before(self.index)
 
     def set(self) -> None:
         self.round.mark(self.index)
 
 
 def _gather_round(futures, rnd: _Round, poll: float = 0.05) -> list:
-    """The results of a layer round's candidates (futures in queue order; see :class:`_Round`), those
-    that are out left aside.  The round is decided once every candidate that is not out has finished:
-    out ones that have not started are cancelled, and out ones still running (compiling) are not waited
-    for -- an XLA compile cannot be interrupted, so such a straggler finishes in its thread, overlapping
-    the refine, and records nothing."""
+    """The results of a layer round's candidates (futures, in queue order; see :class:`_Round`).  Once the
+    first candidate that reached the floor and every one before it have finished, the round is decided:
+    later candidates that have not started are cancelled, and later ones still running (compiling) are
+    not waited for -- an XLA compile cannot be interrupted, so such a straggler finishes in its thread,
+    overlapping the refine, and records nothing."""
     while True:
-        live = [fut for j, fut in enumerate(futures) if not rnd.out(j)]
-        if all(fut.done() for fut in live):
+        first = rnd.first()
+        keep = futures if first is None else futures[:first + 1]
+        if all(fut.done() for fut in keep):
             break
-        wait([fut for fut in live if not fut.done()], timeout=poll, return_when=FIRST_COMPLETED)
-    out = [j for j in range(len(futures)) if rnd.out(j)]
-    for j in out:
-        futures[j].cancel()
-    return [fut.result() for j, fut in enumerate(futures) if j not in out and not fut.cancelled()]
+        wait([fut for fut in keep if not fut.done()], timeout=poll, return_when=FIRST_COMPLETED)
+    for fut in futures[len(keep):]:
+        fut.cancel()
+    return [fut.result() for fut in keep if not fut.cancelled()]
 
 
 def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: np.ndarray) -> bool:

@@ -72,7 +72,7 @@ def test_a_decided_round_does_not_wait_for_later_stragglers():
     from openpbr_fit._fit import _gather_round, _Round
 
     release, started = threading.Event(), threading.Event()
-    rnd = _Round([5, 5])
+    rnd = _Round(2)
 
     def floor_reached(seat):
         started.wait(30)
@@ -103,7 +103,7 @@ def test_a_decided_round_waits_for_earlier_candidates():
     from openpbr_fit._fit import _gather_round, _Round
 
     release = threading.Event()
-    rnd = _Round([5, 5])
+    rnd = _Round(2)
 
     def earlier(seat):
         release.wait(30)
@@ -118,32 +118,3 @@ def test_a_decided_round_waits_for_earlier_candidates():
         futures = [pool.submit(earlier, rnd.seat(0)), pool.submit(floor_reached, rnd.seat(1))]
         got = _gather_round(futures, rnd, poll=0.01)
     assert got == ["earlier", "floor"]
-
-
-def test_a_later_candidate_with_fewer_parameters_is_waited_for_and_wins():
-    """A floor reached by a 7-parameter candidate does not stop a later 5-parameter one (its floored BIC
-    would be lower); once that one reaches the floor too, the first is out."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
-    from openpbr_fit._fit import _gather_round, _Round
-
-    first_done = threading.Event()
-    rnd = _Round([7, 5])
-
-    def coat(seat):
-        seat.set()
-        first_done.set()
-        return "coat"
-
-    def fuzz(seat):
-        first_done.wait(30)
-        stopped = seat.is_set()  # not out: the 7-parameter floor cannot beat it
-        seat.set()
-        return "fuzz (stopped)" if stopped else "fuzz"
-
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        futures = [pool.submit(coat, rnd.seat(0)), pool.submit(fuzz, rnd.seat(1))]
-        got = _gather_round(futures, rnd, poll=0.01)
-    assert got == ["fuzz"]
-    assert rnd.out(0) and not rnd.out(1)
