@@ -97,10 +97,12 @@ def test_unfaithful_static_argument_is_not_stored(store):
 
 def test_disabled_store_writes_nothing(tmp_path):
     folder = _aot.folder()
+    _aot.enable(tmp_path / "exe")
     _aot.disable()
     try:
         out = _aot.CachedJit(_solve)(np.eye(2, dtype=np.float32), np.ones(2, np.float32), 1.0)
         np.testing.assert_allclose(np.asarray(out["x"]), 0.5, rtol=1e-6)
+        assert _aot.folder() is None and not list((tmp_path / "exe").iterdir())
     finally:
         if folder is not None:
             _aot.enable(folder)
