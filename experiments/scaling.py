@@ -14,9 +14,9 @@ fresh subprocess (so that compile caches and peak memory are its own), which
    (for more than ``_fit.SEARCH_SAMPLES`` samples the fitter first
    solves on a 6000-sample subset, then refines on all samples: the per-iteration time is the
    refinement's);
-2. times one LM iteration directly: ``_solvers._normal_equations`` (residual, forward-mode Jacobian,
-   JᵀJ and Jᵀr: what NormalLevenbergMarquardt evaluates once per step) on all samples, first call and
-   best of later calls, and the residual alone (the BSDF forward cost);
+2. times one LM iteration directly: the normal equations (residual, forward-mode Jacobian, JᵀJ and
+   Jᵀr: what the LM evaluates once per step) on all samples, summed over chunks as the fitter's refine
+   does, first call and best of later calls, and the residual alone (the BSDF forward cost);
 3. reports its peak resident memory (``resource.getrusage(RUSAGE_SELF).ru_maxrss``) after loading the
    data, after the fit, and after the iteration timing.
 
@@ -24,9 +24,9 @@ Sweeps: samples 10³, 10⁴, 10⁵, 10⁶ for a dielectric (plastic-like) materi
 structures from ``dielectric`` to ``dielectric+anisotropic+coat+fuzz+thin_film`` at 5000 samples (one
 solve stage).  ``--no-million-fit`` skips the fit above ``FIT_LIMIT`` samples (only the iteration
 timing runs there; the fit time is then estimated as the iterations of the 10⁵ refinement times the
-measured iteration).  Above ``2 * _fit.CHUNK_SAMPLES`` samples the fitter's LM sums its normal
-equations over chunks of ``CHUNK_SAMPLES`` samples (before it did not chunk, and at 10⁶ samples one
-float32 iteration held about 1.4 GB); the iteration timing does the same.
+measured iteration).  The fitter's refine sums its normal equations over chunks of
+``_fit.SEARCH_SAMPLES`` samples, each evaluated by the search's compiled solve; the iteration timing
+does the same (so its first call compiles that solve for the chunk shape).
 
 Writes DIR/scaling.md, DIR/scaling.csv, DIR/scaling.png and the README section ``scaling`` (not with
 --quick).
@@ -132,12 +132,11 @@ def child(cfg: Dict[str, Any]) -> Dict[str, Any]:
     import numpy as np
 
     t_start = time.perf_counter()
-    import equinox as eqx
     import jax
     import jax.numpy as jnp
 
     import openpbr_fit as opf
-    from openpbr_fit import _fit, _solvers
+    from openpbr_fit import _fit
     from openpbr_fit._bsdf import structure_of
     from openpbr_fit._parameters import PARAMETERS, defaults
     from openpbr_fit._reparam import Partition
@@ -184,25 +183,30 @@ def child(cfg: Dict[str, Any]) -> Dict[str, Any]:
         jdt = jnp.float32
         part = Partition(free, {k: x for k, x in _fit._as_dtype_values(v, jdt).items() if k not in free})
         obs = np.asarray(samples.observed, dtype=float)
-        problem = _fit._Problem(part, structure_of(v), wo=jnp.asarray(samples.wo, jdt),
-                                wi=jnp.asarray(samples.wi, jdt), illuminance=jnp.asarray(samples.illuminance, jdt),
-                                exposure=jnp.asarray(samples.exposure, jdt), observed=jnp.asarray(obs, jdt),
-                                weight=jnp.asarray(_fit._weights(obs), jdt))
+        arrays = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
+                      observed=obs, weight=_fit._weights(obs))
+        # as the fitter's refine does: every sample in chunks of the search's size, each chunk's normal
+        # equations from the search's compiled solve (one step: an evaluation), summed on the host
+        chunks = _fit._Chunks(arrays, _fit.SEARCH_SAMPLES, lambda a: jnp.asarray(np.asarray(a, dtype=jdt)))
+        problems = chunks.problems(part, structure_of(v))
         u = part.pack(v, dtype=jdt)
-        m = int(np.prod(problem.observed.shape))
-        if problem.chunks > 1:  # as the fitter's LM does above 2 * CHUNK_SAMPLES samples
-            step = eqx.filter_jit(lambda p, y: _solvers._normal_equations_chunked(
-                lambda a, b: (p(a, b), None), y, p.chunks, m)[1:4])
-        else:
-            step = eqx.filter_jit(lambda p, y: _solvers._normal_equations(lambda a, b: (p(a), None), y, None)[1:4])
-        out["chunks"] = problem.chunks
-        forward = eqx.filter_jit(lambda p, y: p(y))
+        one, lam0 = jnp.asarray(1), jnp.asarray(1e-3, jdt)
+
+        def step(_, y):
+            outs = [_fit._run(p, y, one, lam0, "lm", 100, 1e-5, 1e-6) for p in problems]
+            return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4]) for o in outs], axis=0),
+                    np.sum([np.asarray(o[6]) for o in outs], axis=0))
+
+        def forward(_, y):
+            return chunks.predict(part, structure_of(v), part.unpack(y))
+
+        out["chunks"] = len(problems)
 
         def timed(fn, reps):
             ts = []
             for _ in range(reps):
                 t = time.perf_counter()
-                jax.block_until_ready(fn(problem, u))
+                jax.block_until_ready(fn(None, u))
                 ts.append(time.perf_counter() - t)
             return ts
 
@@ -364,9 +368,9 @@ def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool
              f"{NOISE:.0%} relative noise (so the relative RMSE of a good fit is about {NOISE:g}); "
              f"`opf.fit(samples, structure=..., multistart=False)` called once cold and again warm (compile = "
              f"cold − warm wall time; warm: the fastest of 3 calls up to 20000 samples); one LM iteration = "
-             f"`_solvers._normal_equations` on all samples (residual, forward-mode "
-             f"Jacobian, JᵀJ, Jᵀr), summed over chunks of {_fit.CHUNK_SAMPLES} samples above "
-             f"{2 * _fit.CHUNK_SAMPLES} as in the fitter; peak memory = the process's `ru_maxrss`. Plot: "
+             f"the normal equations on all samples (residual, forward-mode Jacobian, JᵀJ, Jᵀr), summed over "
+             f"chunks of {_fit.SEARCH_SAMPLES} samples as in the fitter's refine; peak memory = the process's "
+             f"`ru_maxrss`. Plot: "
              f"`experiments/results/{NAME}.png`.\n",
              "Against the number of samples (dielectric):\n",
              "| samples | free | fit cold s | fit warm s | compile s | iterations (search + all) | s / iteration "
@@ -412,11 +416,11 @@ def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool
                      + ", ".join(f"{r['structure']} at {r['samples']} samples (relative RMSE {r['rel_rmse']:.2g})"
                                  for r in worse) + "; their iteration counts are those of that descent.")
     chunked = [r for r in samples_rows if (r.get("chunks") or 1) > 1]
-    notes.append(f"Above {2 * _fit.CHUNK_SAMPLES} samples the LM's normal equations are summed over chunks of "
-                 f"{_fit.CHUNK_SAMPLES} samples (one `lax.scan`; "
+    notes.append(f"Above {_fit.SEARCH_SAMPLES} samples the refine's normal equations are summed over chunks of "
+                 f"{_fit.SEARCH_SAMPLES} samples, each evaluated by the search's compiled solve ("
                  + (", ".join(f"{r['samples']} samples: {r['chunks']} chunks" for r in chunked) or "no row here")
-                 + "), so the forward-mode Jacobian's working memory is that of one chunk; below that, one vmapped "
-                   "`jvp` forms the whole P × 3N Jacobian.")
+                 + "), so the forward-mode Jacobian's working memory is that of one chunk, and no capture size "
+                   "compiles anything the search has not.")
     big = [r for r in samples_rows if not r.get("fit")]
     ref = next((r for r in reversed(samples_rows) if r.get("iterations") and r["samples"] > 6000), None)
     for r in big:

@@ -30,8 +30,12 @@ candidate starts from several points (``specular_roughness`` for the bases, the 
 fuzz's roughness, the film's thickness and IOR); each start runs ``SCREEN_STEPS`` steps and only
 the best goes on to convergence.
 
-Large captures: above ``2 * CHUNK_SAMPLES`` samples the LM's normal equations are summed over chunks of
-``CHUNK_SAMPLES`` samples, so the forward-mode Jacobian's memory is that of one chunk.  Compiled solves
+Coarse to fine: the search runs on a fixed random subset of ``SEARCH_SAMPLES`` samples; the chosen
+structure is then refined on every sample, whose normal equations are summed over chunks of the
+subset's size, each evaluated by the search's own compiled solve (see :class:`_Chunks` and
+:func:`~openpbr_fit._solvers.solve_summed`).  So a capture of any size compiles each structure's
+solve once, its memory is that of one chunk's Jacobian, and the compiled functions serve every
+capture.  Compiled solves
 are kept on disk by :mod:`openpbr_fit._aot` once :func:`openpbr_fit.enable_compilation_cache` is on
 (the CLI turns it on unless ``--no-cache``).
 
@@ -64,7 +68,7 @@ from ._disable import disabled
 from ._material import Material
 from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from ._reparam import Partition, as_python, near_bound
-from ._solvers import SOLVERS, _normal_equations, solve
+from ._solvers import SOLVERS, _normal_equations, solve, solve_summed
 from . import _aot
 from ._aot import cached_jit
 
@@ -106,10 +110,10 @@ chosen structure is then refined on all samples from the search's result (coarse
 REFINE_BELOW = 1e-5
 """The search's subset fit is not refined on all samples when it already reaches this relative RMSE on
 all of them (noise-free data fitted exactly: more samples cannot move it by anything that matters)."""
-CHUNK_SAMPLES = 131072
-"""Above twice this many samples the LM's normal equations JᵀJ and Jᵀr are summed over chunks of this
-many samples (a ``lax.scan``), so that the forward-mode Jacobian's working memory stays that of one
-chunk (it grows like P·N otherwise)."""
+STOP_BELOW = REFINE_BELOW
+"""An ``lm`` solve stops (converged) once its relative RMSE is at or below this: noise-free data fitted
+that closely; more steps change no parameter that the data determine by anything that matters (and
+the refine on all samples, with 5x the samples per step, would spend most of its steps there)."""
 SCREEN_STEPS = 8
 """Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
 twice as many more, and only the lowest-cost one goes on to convergence (successive halving)."""
@@ -150,34 +154,8 @@ class _Problem(eqx.Module):
         return predicted(samples, lambda wo, wi: evaluate_bsdf(values, wo, wi, s), emission)
 
     def __call__(self, u, args=None):
-        """Weighted residuals (N, 3); with ``args`` an integer chunk index (traced), those of that chunk
-        of :attr:`chunk_size` samples only (see :meth:`chunk`)."""
-        if args is not None:
-            return self.chunk(args)(u)
+        """Weighted residuals (N, 3)."""
         return (self.predict(self.values(u)) - self.observed) * self.weight
-
-    @property
-    def chunk_size(self) -> int:
-        """Samples per chunk of the solver's normal equations: all of them up to 2·CHUNK_SAMPLES, else
-        CHUNK_SAMPLES (decided from the static shape, at trace time)."""
-        n = self.observed.shape[0]
-        return n if n <= 2 * CHUNK_SAMPLES else CHUNK_SAMPLES
-
-    @property
-    def chunks(self) -> int:
-        return -(-self.observed.shape[0] // self.chunk_size)
-
-    def chunk(self, i) -> "_Problem":
-        """The problem restricted to chunk ``i`` (a traced index) of :attr:`chunk_size` samples.  The
-        last chunk is the last chunk_size samples, with the weight of those that the chunk before it
-        already holds set to 0, so that every sample counts once."""
-        n, c = self.observed.shape[0], self.chunk_size
-        start = jnp.minimum(i * c, n - c)
-        take = lambda a: jax.lax.dynamic_slice_in_dim(a, start, c, axis=0)  # noqa: E731
-        fresh = (start + jnp.arange(c)) >= i * c
-        weight = jnp.where(fresh[:, None], take(self.weight), jnp.zeros((), self.weight.dtype))
-        return _Problem(self.partition, self.structure, take(self.wo), take(self.wi), take(self.illuminance),
-                        take(self.exposure), take(self.observed), weight)
 
 
 @dataclass(frozen=True)
@@ -188,18 +166,58 @@ class _SampleView:
     exposure: Any
 
 
+class _Chunks:
+    """Every sample, as chunks of one size (the search subset's): chunk i holds samples
+    [i·size, (i+1)·size), the last one the last ``size`` samples, with weight 0 on those the chunk before
+    it already holds.  Functions compiled for the search's problems then serve every sample of any
+    capture (the same shapes: the same executables, in memory and on disk)."""
+
+    def __init__(self, arrays: Mapping[str, np.ndarray], size: int, host: Callable):
+        n = len(arrays["observed"])
+        self.n, self.size = n, min(size, n)
+        self.starts = list(range(0, n - self.size, self.size)) + [n - self.size]
+        self.data = []
+        for i, s0 in enumerate(self.starts):
+            chunk = {k: a[s0:s0 + self.size] for k, a in arrays.items()}
+            if i and s0 < i * self.size:  # the last chunk overlaps the one before it
+                fresh = (s0 + np.arange(self.size)) >= i * self.size
+                chunk["weight"] = np.where(fresh[:, None], chunk["weight"], 0.0)
+            self.data.append({k: host(a) for k, a in chunk.items()})
+
+    def problems(self, partition: Partition, structure: Structure) -> List[_Problem]:
+        return [_Problem(partition, structure, **d) for d in self.data]
+
+    def join(self, parts: Sequence[np.ndarray]) -> np.ndarray:
+        """Per-chunk rows (size, ...) back to the samples' order (n, ...)."""
+        last = parts[-1][(len(self.starts) - 1) * self.size - self.starts[-1]:]
+        return np.concatenate([np.asarray(p) for p in parts[:-1]] + [np.asarray(last)], axis=0)
+
+    def predict(self, partition: Partition, structure: Structure, values) -> np.ndarray:
+        outs = [_prediction(p, values) for p in self.problems(partition, structure)]  # dispatched, then read
+        return self.join([np.asarray(o, dtype=float) for o in outs])
+
+    def curvature(self, partition: Partition, structure: Structure, u):
+        """½‖r‖² and JᵀJ at u over every sample (summed over the chunks)."""
+        outs = [_curvature(p, u) for p in self.problems(partition, structure)]
+        return (sum(float(c) for c, _ in outs), np.sum([np.asarray(j, dtype=float) for _, j in outs], axis=0))
+
+
 @cached_jit
 def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rtol: float, atol: float):
     """One solve of at most ``budget`` steps (a traced integer: ``lm`` only; the others run to
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
-    (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping)."""
+    (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None).
+    With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ and Jᵀr at u0 (its first step), which
+    :func:`_normal_summed` uses to sum the normal equations of any number of samples over chunks of one
+    shape (the same executable as the search's)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype),
-                chunks=(problem, problem.chunks) if problem.chunks > 1 else None)
+                cost_floor=0.5 * problem.observed.size * STOP_BELOW ** 2)
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
-        return sol.value, sol.stats["cost"], sol.result, sol.stats["num_steps"], sol.stats["jtj"], sol.stats["lambda"]
+        st = sol.stats
+        return sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"]
     r = problem(sol.value)
-    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping
+    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping, None
 
 
 def _stop_reason(result) -> str:
@@ -266,7 +284,7 @@ PROGRESS_STEPS = 15
 with a progress line after each."""
 
 
-def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: int, rtol: float, atol: float,
+def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: int, rtol: float, atol: float,
                      dtype, label: Optional[str], say: Callable[[str], None], damping: float = 1e-3,
                      cancelled: Callable[[], bool] = lambda: False):
     """Up to ``steps`` solver steps from u0; returns (u, cost, converged, steps, JᵀJ or None, damping, why)
@@ -278,13 +296,13 @@ def _solve_in_chunks(problem: _Problem, u0, steps: int, solver: str, max_steps: 
     is asked between pieces: when it says so the solve ends there, unconverged.
     """
     if solver != "lm":
-        u, cost, result, n, jtj, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype),
+        u, cost, result, n, jtj, _, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype),
                                           solver, max_steps, rtol, atol)
         return u, float(cost), bool(result == optx.RESULTS.successful), int(n), jtj, damping, _stop_reason(result)
     done, u, t0 = 0, u0, time.perf_counter()
     while True:
         budget = min(PROGRESS_STEPS if label else steps, steps - done)
-        u, cost, _, n, jtj, lam = _run(problem, u, jnp.asarray(budget), jnp.asarray(damping, dtype), solver,
+        u, cost, _, n, jtj, lam, _ = _run(problem, u, jnp.asarray(budget), jnp.asarray(damping, dtype), solver,
                                        max_steps, rtol, atol)
         done, cost, damping = done + int(n), float(cost), float(lam)
         finished = int(n) < budget
@@ -596,18 +614,23 @@ def fit(
         obs = np.asarray(samples.observed, dtype=float)
         weights_all = _weights(obs)
 
+        def host(a):  # converted with numpy: an eager jnp conversion compiles an XLA call per process
+            return jnp.asarray(np.asarray(a, dtype=jdt))
+
+        columns = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
+                       observed=obs, weight=weights_all)
+
         def arrays_of(sel):
-            def host(a):  # converted with numpy: an eager jnp conversion compiles an XLA call per process
-                return jnp.asarray(np.asarray(a[sel], dtype=jdt))
-            return dict(wo=host(samples.wo), wi=host(samples.wi), illuminance=host(samples.illuminance),
-                        exposure=host(samples.exposure), observed=host(obs), weight=host(weights_all))
+            return {k: host(np.asarray(a)[sel]) for k, a in columns.items()}
 
         everything = np.arange(len(samples))
-        arrays = arrays_of(everything)
         coarse = len(samples) > SEARCH_SAMPLES
         subset = (np.sort(np.random.default_rng(0).choice(len(samples), SEARCH_SAMPLES, replace=False))
                   if coarse else everything)
-        arrays_search = arrays_of(subset) if coarse else arrays
+        arrays_search = arrays_of(subset)
+        # every sample in chunks of the search's shape: the refine, the predictions and the curvature
+        # below reuse the search's compiled functions (see _Chunks); only one chunk's Jacobian at a time
+        chunks = _Chunks({k: np.asarray(a) for k, a in columns.items()}, len(subset), host)
         variance_floor = max(16.0 * float(jnp.finfo(jdt).eps), SIGNIFICANCE) ** 2
         tol_r = rtol if rtol is not None else (1e-5 if dtype == "float32" else 1e-9)
         tol_a = atol if atol is not None else (1e-6 if dtype == "float32" else 1e-10)
@@ -673,7 +696,7 @@ def fit(
                 if u_start is not None and u_start.shape == u0.shape:
                     u0 = u_start  # the search's own optimum (not clipped off the bounds again)
                 tc = time.perf_counter()
-                run = _solve_in_chunks(problem, u0, SCREEN_STEPS if screen else max_steps, solver, max_steps,
+                run = _solve_in_pieces(problem, u0, SCREEN_STEPS if screen else max_steps, solver, max_steps,
                                        tol_r, tol_a, jdt, None if screen else label, say, cancelled=cancelled)
                 if j == 0:
                     compile_spans.append((tc, time.perf_counter()))  # the first call includes the compile
@@ -686,14 +709,14 @@ def fit(
                 for run, part, problem, v in runs[:max(2, len(runs) // 4)]:
                     if not run[2]:
                         u, cost, ok, n, jtj, lam, _ = run
-                        more = _solve_in_chunks(problem, u, 2 * SCREEN_STEPS, solver, max_steps, tol_r, tol_a, jdt,
+                        more = _solve_in_pieces(problem, u, 2 * SCREEN_STEPS, solver, max_steps, tol_r, tol_a, jdt,
                                                 None, say, lam, cancelled)
                         run = more[:3] + (n + more[3],) + more[4:]
                     kept.append((run, part, problem, v))
                 runs = sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
             (u, cost, ok, steps, jtj, lam, why), part, problem, v_start = runs[0]
             if screen and not ok and not cancelled():  # the best screened start goes on to convergence
-                u, cost, ok, more, jtj, lam, why = _solve_in_chunks(problem, u, max_steps - steps, solver, max_steps,
+                u, cost, ok, more, jtj, lam, why = _solve_in_pieces(problem, u, max_steps - steps, solver, max_steps,
                                                                tol_r, tol_a, jdt, label, say, lam, cancelled)
                 steps += more
             if 2.0 * cost / m_data <= variance_floor and not final and round_over is not None:
@@ -726,6 +749,36 @@ def fit(
             f = fitted[key]
             out = as_python(_unpacked(f["part"], f["u"]))
             out.update({k: x for k, x in f["start"].items() if k not in f["part"].free})
+            return out
+
+        def refine_summed(key, cand: Candidate) -> Candidate:
+            """The chosen structure's ``lm`` solve on every sample, from the search's optimum: the normal
+            equations are summed over the chunks, each evaluated by the search's own compiled solve (one
+            step: an evaluation at u), and the LM steps are taken on the host (``solve_summed``)."""
+            f0 = fitted[key]
+            problems = chunks.problems(f0["part"], f0["structure"])
+            label = cand.label + " (all samples)"
+            t0 = time.perf_counter()
+            one, lam0 = jnp.asarray(1), jnp.asarray(1e-3, jdt)
+
+            def normal(u):
+                outs = [_run(p, u, one, lam0, solver, max_steps, tol_r, tol_a) for p in problems]  # all dispatched
+                return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4], dtype=float) for o in outs], axis=0),
+                        np.sum([np.asarray(o[6], dtype=float) for o in outs], axis=0))
+
+            def progress(n, cost):
+                if n % PROGRESS_STEPS == 0:
+                    say(f"  {label}: step {n}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
+
+            u, cost, ok, steps, jtj, _, _ = solve_summed(
+                normal, f0["u"], m, steps=max_steps, rtol=tol_r, box=f0["part"].box(jdt),
+                cost_floor=0.5 * m * STOP_BELOW ** 2, progress=progress)
+            why = "" if math.isfinite(cost) else "non-finite cost"
+            out = Candidate(cand.base, cand.layers, cost, f0["part"].size, cand.bic, ok and not why, steps,
+                            time.perf_counter() - t0, why)
+            fitted[key] = dict(f0, u=u, jtj=jtj)
+            history.append((time.perf_counter() - t_start, cost, label))
+            say(f"{label:40s} cost {cost:.4g}  {steps} steps  {out.seconds:.1f} s")
             return out
 
         rough_starts = ([{"specular_roughness": r, "specular_roughness_anisotropy": a} for r in ROUGHNESS_STARTS
@@ -793,26 +846,27 @@ def fit(
         # refine the chosen structure on every sample, from the search's values -- unless the subset
         # fit is already at the dtype's rounding level (more samples cannot change what it found)
         refined = coarse and 2.0 * best.cost / m_search > (16.0 * float(jnp.finfo(jdt).eps)) ** 2
-        full = _Problem(fitted[key]["part"], fitted[key]["structure"], **arrays) if coarse else None
         if refined:  # ... or unless its values already fit every sample to REFINE_BELOW (noise-free data)
-            r_full = (np.asarray(_prediction(full, _as_dtype_values(values_of(key), jdt)), dtype=float)
-                      - obs) * np.asarray(arrays["weight"], dtype=float)
+            r_full = (chunks.predict(fitted[key]["part"], fitted[key]["structure"],
+                                     _as_dtype_values(values_of(key), jdt)) - obs) * weights_all
             refined = not float(np.mean(r_full ** 2)) <= REFINE_BELOW ** 2
         if refined:
             search_cost = best
-            best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays, final=True,
-                                 u_start=fitted[key]["u"])
+            if solver == "lm":
+                best = refine_summed(key, best)
+            else:  # the stock solvers take one residual function: all samples at once
+                best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays_of(everything),
+                                     final=True, u_start=fitted[key]["u"])
             best = dataclasses.replace(best, bic=search_cost.bic)
         f = fitted[key]
         part, u = f["part"], f["u"]
-        problem = f["problem"] if not coarse or refined else full
         values = values_of(key)
         warnings_out: List[str] = []
 
-        weight = np.asarray(arrays["weight"], dtype=float)
+        weight = weights_all
 
         def residuals_of(vals):
-            return (np.asarray(_prediction(problem, _as_dtype_values(vals, jdt)), dtype=float) - obs) * weight
+            return (chunks.predict(part, f["structure"], _as_dtype_values(vals, jdt)) - obs) * weight
 
         def cost_of(vals):
             return 0.5 * float(np.sum(residuals_of(vals) ** 2))
@@ -863,7 +917,7 @@ def fit(
         elif f["jtj"] is not None:  # fitted on the subset only: its curvature scaled to all samples
             cost_u, jtj = cost_of(values_of(key)), np.asarray(f["jtj"], dtype=float) * (m / m_search)
         else:
-            cost_u, jtj = _curvature(problem, u)
+            cost_u, jtj = chunks.curvature(part, f["structure"], u)
         jtj = np.asarray(jtj, dtype=float)
         k = part.size
         dof = max(m - k, 1)
@@ -946,7 +1000,7 @@ def fit(
                 warnings_out.append(f"{name} is undetermined by these data")
 
         material = Material(values, name="fitted")
-        pred = np.asarray(_prediction(problem, _as_dtype_values(values, jdt)), dtype=float)
+        pred = chunks.predict(part, f["structure"], _as_dtype_values(values, jdt))
 
     metrics, per_image = _metrics(samples, obs, pred)
     wall = time.perf_counter() - t_start

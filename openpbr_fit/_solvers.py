@@ -5,15 +5,20 @@
 ``max_steps``, ``throw`` and result codes), built for what the fit needs (see
 ``shared/notes/solver-calibration.md`` for the measurements that motivated it):
 
-* one dense forward-mode Jacobian ``J`` (``jax.jacfwd``) per *accepted* step — never on
-  rejected ones — and the normal equations ``JᵀJ`` (P×P) and ``Jᵀr`` formed right away, behind
-  an ``optimization_barrier`` so that XLA does not fuse the Jacobian into the products;
+* one dense forward-mode Jacobian ``J`` (a vmapped ``jax.jvp``) per trial point, with the residual
+  from the same pass, and the normal equations ``JᵀJ`` (P×P) and ``Jᵀr`` formed right away, behind
+  an ``optimization_barrier`` so that XLA does not fuse the Jacobian into the products (on a
+  rejected step that Jacobian is wasted: rare with Nielsen's damping, and the model is traced once);
 * Marquardt damping ``(JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr`` solved by Cholesky, with Nielsen's
   (1999) update of λ from the gain ratio ρ (actual / predicted decrease of the cost);
 * a termination test that fits float32: stop on an accepted step whose relative cost
-  decrease is below ``rtol`` *and* whose step is below ``atol + rtol·|y|`` (∞-norm), or when
-  the gradient ``Jᵀr`` vanishes, or when λ has grown past ``lambda_max`` (no descent
-  direction is left at this precision).
+  decrease is below ``rtol`` and whose predicted decrease is below that too, or when the cost
+  reaches the dtype's precision floor (or the caller's ``cost_floor``), or when the gradient
+  ``Jᵀr`` vanishes, or when λ has grown past ``lambda_max`` (no descent direction is left at this
+  precision).
+
+Its arithmetic is a pair of pure functions (:func:`lm_proposal`, :func:`lm_judgement`), which
+:func:`solve_summed` also drives from the host for normal equations summed over sample chunks.
 
 The stock optimistix solvers (``LevenbergMarquardt``, ``GaussNewton``, ``Dogleg``, and
 ``BFGS`` on ½‖r‖²) remain available by name through :func:`make_solver`.
@@ -21,7 +26,7 @@ The stock optimistix solvers (``LevenbergMarquardt``, ``GaussNewton``, ``Dogleg`
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, Optional
 
 import equinox as eqx
 import jax
@@ -31,12 +36,13 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
+from ._aot import cached_jit
+
 SOLVERS = ("lm", "optx-lm", "gauss-newton", "dogleg", "bfgs")
 """Names accepted by :func:`make_solver` (and ``openpbr-fit fit --solver``)."""
 
 
 class _LMState(eqx.Module):
-    residual: Float[Array, " m"]
     cost: Float[Array, ""]
     jtj: Float[Array, "p p"]
     jtr: Float[Array, " p"]
@@ -68,27 +74,72 @@ def _normal_equations(fn, y, args):
     return r, 0.5 * jnp.sum(r * r), jtj, jtr, aux
 
 
-def _normal_equations_chunked(fn, y, chunks: int, m: int):
-    """:func:`_normal_equations` summed over ``chunks`` chunks of the residual (one ``lax.scan``).
+# The LM's arithmetic, as pure functions of the normal equations: the traced solver below and the
+# host-driven :func:`solve_summed` (normal equations summed over sample chunks) both use them.
 
-    ``fn(y, i)`` gives the residuals of chunk ``i``, all chunks of one size; the full residual of
-    length ``m`` is the chunks in order, where the last one may overlap the one before it (its
-    overlapping part must then be 0, and is left out here).  Only one chunk's Jacobian exists at a time.
+def lm_proposal(y, jtj, jtr, lam, box, max_step: float):
+    """The damped step from y: ``(JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr`` by Cholesky, each coordinate clipped to
+    ``±max_step``; with ``box = (lo, hi)`` an active set holds the coordinates on a limit whose descent
+    points outwards, and the rest is projected onto the box.  Returns (δ, y + δ, Cholesky succeeded)."""
+    dtype, p = jtj.dtype, y.shape[0]
+    diag = jnp.diagonal(jtj)
+    scale = jnp.maximum(diag, jnp.asarray(1e-12, dtype) * (1.0 + jnp.max(diag)))
+    a = jtj + lam * jnp.diag(scale)
+    rhs = jtr
+    if box is not None:
+        # active set: a coordinate on its box limit whose descent direction points outwards is held
+        # there (its row and column of the system become the identity, its step 0)
+        active = ((y <= box[0]) & (rhs > 0)) | ((y >= box[1]) & (rhs < 0))
+        a = jnp.where(active[:, None] | active[None, :], jnp.zeros_like(a), a) + jnp.diag(
+            jnp.where(active, jnp.ones_like(diag), jnp.zeros_like(diag)))
+        rhs = jnp.where(active, jnp.zeros_like(rhs), rhs)
+    chol = jnp.linalg.cholesky(a)
+    chol_ok = jnp.all(jnp.isfinite(chol))
+    chol = jnp.where(chol_ok, chol, jnp.eye(p, dtype=dtype))
+    delta = -jax.scipy.linalg.cho_solve((chol, True), rhs)
+    delta = jnp.where(chol_ok, delta, jnp.zeros_like(delta))
+    # no coordinate moves by more than ``max_step`` per step: early long steps would otherwise throw
+    # parameters onto their bounds (where the sigmoid's flat tail makes the Gauss-Newton step huge)
+    delta = jnp.clip(delta, -max_step, max_step)
+    if box is not None:  # projection of the rest onto the box
+        y_try = jnp.clip(y + delta, box[0], box[1])
+        delta = y_try - y
+    else:
+        y_try = y + delta
+    return delta, y_try, chol_ok
+
+
+def lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m: int, cost_floor, *,
+                 rtol: float, gtol: float, lambda_max: float, norm: Callable = optx.max_norm):
+    """Accept or reject the trial point of :func:`lm_proposal`, and update the damping (Nielsen 1999: from
+    the gain ratio ρ of actual to predicted decrease).  ``first``: the start point's own evaluation (always
+    accepted); ``m``: residual entries.  Returns (accept, λ, ν, terminate), where terminate means:
+
+    * MINPACK-style, an accepted step changed the cost by less than ``rtol`` (relative) and the local model
+      predicts no more than that either; or
+    * the cost is at the dtype's precision floor (½·m·(16 eps)²) or at ``cost_floor`` (None: none); or
+    * the gradient Jᵀr vanishes; or the damping ran away past ``lambda_max`` (no descent direction is left).
     """
-    p = y.shape[0]
-
-    def body(carry, i):
-        jtj, jtr, cost = carry
-        r_i, cost_i, jtj_i, jtr_i, aux_i = _normal_equations(fn, y, i)
-        return (jtj + jtj_i, jtr + jtr_i, cost + cost_i), (r_i, aux_i)
-
-    zero = (jnp.zeros((p, p), y.dtype), jnp.zeros((p,), y.dtype), jnp.zeros((), y.dtype))
-    (jtj, jtr, cost), (rs, auxs) = jax.lax.scan(body, zero, jnp.arange(chunks))
-    size = rs.shape[1]
-    tail = m - (chunks - 1) * size  # the last chunk's entries that no other chunk holds
-    r = jnp.concatenate([jnp.ravel(rs[:-1]), rs[-1, size - tail:]])
-    aux = jax.tree_util.tree_map(lambda a: a[-1], auxs)
-    return r, cost, jtj, jtr, aux
+    dtype = jtj.dtype
+    predicted = -(delta @ jtr) - 0.5 * (delta @ (jtj @ delta))
+    actual = cost - cost_try
+    rho = actual / jnp.where(predicted > 0, predicted, jnp.asarray(1.0, dtype))
+    accept = first | (chol_ok & jnp.isfinite(cost_try) & (predicted > 0) & (rho > 1e-4))
+    shrink = jnp.where(first, 1.0, jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3))
+    lam_new = jnp.where(accept, lam * shrink, lam * nu)
+    nu_new = jnp.where(accept, jnp.asarray(2.0, dtype), 2.0 * nu)
+    rel_actual = jnp.abs(actual) <= rtol * cost
+    rel_predicted = predicted <= rtol * cost
+    converged = accept & ~first & rel_actual & rel_predicted
+    cost_new = jnp.where(accept, cost_try, cost)
+    jtr_new = jnp.where(accept, jtr_try, jtr)
+    eps = jnp.finfo(dtype).eps
+    at_floor = cost_new <= 0.5 * m * (16.0 * eps) ** 2
+    if cost_floor is not None:  # the caller's "good enough" (e.g. noise-free data fitted far below any use)
+        at_floor = at_floor | (cost_new <= cost_floor)
+    stalled = lam_new > lambda_max
+    flat_gradient = norm(jtr_new) <= gtol * (1.0 + cost_new)
+    return accept, lam_new, nu_new, converged | at_floor | stalled | flat_gradient
 
 
 class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
@@ -110,82 +161,33 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         # Jᵀr = 0, and it is accepted because the cost starts at +inf), so that the model and its
         # Jacobian are traced once, in ``step``.
         dtype = jax.tree_util.tree_leaves(f_struct)[0].dtype
-        m = sum(int(np.prod(l.shape)) for l in jax.tree_util.tree_leaves(f_struct))
         p = y.shape[0]
         aux = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), aux_struct)
         return _LMState(
-            residual=jnp.zeros((m,), dtype), cost=jnp.asarray(jnp.inf, dtype),
-            jtj=jnp.zeros((p, p), dtype), jtr=jnp.zeros((p,), dtype),
+            cost=jnp.asarray(jnp.inf, dtype), jtj=jnp.zeros((p, p), dtype), jtr=jnp.zeros((p,), dtype),
             lam=jnp.asarray((options or {}).get("lambda_init", self.lambda_init), dtype), nu=jnp.asarray(2.0, dtype),
             terminate=jnp.array(False), num_steps=jnp.array(0), num_accepted=jnp.array(0), aux=aux,
         )
 
     def step(self, fn, y, args, options, state: _LMState, tags):
-        dtype = state.cost.dtype
-        p = y.shape[0]
-        diag = jnp.diagonal(state.jtj)
-        scale = jnp.maximum(diag, jnp.asarray(1e-12, dtype) * (1.0 + jnp.max(diag)))
-        a = state.jtj + state.lam * jnp.diag(scale)
-        rhs = state.jtr
-        box = (options or {}).get("box")
-        if box is not None:
-            # active set: a coordinate on its box limit whose descent direction points outwards is held
-            # there (its row and column of the system become the identity, its step 0)
-            active = ((y <= box[0]) & (rhs > 0)) | ((y >= box[1]) & (rhs < 0))
-            a = jnp.where(active[:, None] | active[None, :], jnp.zeros_like(a), a) + jnp.diag(
-                jnp.where(active, jnp.ones_like(diag), jnp.zeros_like(diag)))
-            rhs = jnp.where(active, jnp.zeros_like(rhs), rhs)
-        chol = jnp.linalg.cholesky(a)
-        chol_ok = jnp.all(jnp.isfinite(chol))
-        chol = jnp.where(chol_ok, chol, jnp.eye(p, dtype=dtype))
-        delta = -jax.scipy.linalg.cho_solve((chol, True), rhs)
-        delta = jnp.where(chol_ok, delta, jnp.zeros_like(delta))
-        # no coordinate moves by more than ``max_step`` per step: early long steps would otherwise throw
-        # parameters onto their bounds (where the sigmoid's flat tail makes the Gauss-Newton step huge)
-        delta = jnp.clip(delta, -self.max_step, self.max_step)
-        if box is not None:  # projection of the rest onto the box
-            y_try = jnp.clip(y + delta, box[0], box[1])
-            delta = y_try - y
-        else:
-            y_try = y + delta
+        options = options or {}
+        delta, y_try, chol_ok = lm_proposal(y, state.jtj, state.jtr, state.lam, options.get("box"), self.max_step)
         first = ~jnp.isfinite(state.cost)
         # One forward-mode pass gives the trial residual and its Jacobian; on a rejected step the
         # Jacobian is wasted, which is rare with Nielsen's damping and keeps a single trace.
-        chunks = (options or {}).get("chunks")
-        if chunks is not None:  # the residual comes in chunks: (chunk_fn, count), chunk_fn(y, i) (see ``solve``)
-            chunk_fn, count = chunks
-            r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations_chunked(
-                lambda y_, i: (chunk_fn(y_, i), None), y_try, count, state.residual.shape[0])
-        else:
-            r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations(fn, y_try, args)
-        predicted = -(delta @ state.jtr) - 0.5 * (delta @ (state.jtj @ delta))
-        actual = state.cost - cost_try
-        rho = actual / jnp.where(predicted > 0, predicted, jnp.asarray(1.0, dtype))
-        accept = first | (chol_ok & jnp.isfinite(cost_try) & (predicted > 0) & (rho > 1e-4))
-        shrink = jnp.where(first, 1.0, jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3))
+        r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations(fn, y_try, args)
+        accept, lam, nu, terminate = lm_judgement(
+            first, chol_ok, delta, state.cost, state.jtj, state.jtr, cost_try, jtr_try, state.lam, state.nu,
+            r_try.shape[0], options.get("cost_floor"), rtol=self.rtol, gtol=self.gtol, lambda_max=self.lambda_max,
+            norm=self.norm)
         pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
-        y_new = pick(y_try, y)
-        r, cost, jtj, jtr = pick(r_try, state.residual), pick(cost_try, state.cost), pick(jtj_try, state.jtj), \
-            pick(jtr_try, state.jtr)
-        aux = jax.tree_util.tree_map(pick, aux_try, state.aux)
-        lam = pick(state.lam * shrink, state.lam * state.nu)
-        nu = pick(jnp.asarray(2.0, dtype), 2.0 * state.nu)
-        # MINPACK-style: stop when an accepted step changed the cost by less than rtol (relative)
-        # and the local model predicts no more than that either; or when the residual is at the
-        # precision floor of the dtype; or when the gradient vanishes; or when damping ran away.
-        rel_actual = jnp.abs(actual) <= self.rtol * state.cost
-        rel_predicted = predicted <= self.rtol * state.cost
-        converged = accept & ~first & rel_actual & rel_predicted
-        eps = jnp.finfo(dtype).eps
-        at_floor = cost <= 0.5 * r.shape[0] * (16.0 * eps) ** 2
-        stalled = lam > self.lambda_max
-        flat_gradient = self.norm(jtr) <= self.gtol * (1.0 + cost)
         state = _LMState(
-            residual=r, cost=cost, jtj=jtj, jtr=jtr, lam=lam, nu=nu,
-            terminate=converged | at_floor | stalled | flat_gradient,
-            num_steps=state.num_steps + 1, num_accepted=state.num_accepted + jnp.where(accept, 1, 0), aux=aux,
+            cost=pick(cost_try, state.cost), jtj=pick(jtj_try, state.jtj), jtr=pick(jtr_try, state.jtr), lam=lam,
+            nu=nu, terminate=terminate, num_steps=state.num_steps + 1,
+            num_accepted=state.num_accepted + jnp.where(accept, 1, 0),
+            aux=jax.tree_util.tree_map(pick, aux_try, state.aux),
         )
-        return y_new, state, aux
+        return pick(y_try, y), state, state.aux
 
     def terminate(self, fn, y, args, options, state: _LMState, tags):
         # ``options["step_budget"]`` (an integer array, so a traced value: changing it does not
@@ -196,7 +198,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def postprocess(self, fn, y, aux, args, options, state: _LMState, tags, result):
         return y, aux, {"num_accepted": state.num_accepted, "cost": state.cost, "lambda": state.lam,
-                        "jtj": state.jtj}
+                        "jtj": state.jtj, "jtr": state.jtr}
 
 
 _RANK_SAFE = lx.AutoLinearSolver(well_posed=False)
@@ -221,16 +223,15 @@ def make_solver(name: str = "lm", rtol: float = 1e-6, atol: float = 1e-8):
 
 
 def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, rtol: float = 1e-6,
-          atol: float = 1e-8, step_budget=None, lambda_init=None, box=None, chunks=None):
+          atol: float = 1e-8, step_budget=None, lambda_init=None, box=None, cost_floor=None):
     """Minimise ½‖residual_fn(y, args)‖² from y0 with the named solver; returns the optimistix Solution.
 
     ``residual_fn(y, args) -> r`` (any shape).  Does not raise when the solver fails; inspect
     ``solution.result`` (``optimistix.RESULTS.successful`` or not).  ``lm`` only, both may be traced
     values (changing them does not recompile): ``step_budget`` ends the solve after that many steps,
     below ``max_steps``; ``lambda_init`` replaces the solver's initial damping; ``box = (lo, hi)``
-    keeps every iterate within those limits (projected steps); ``chunks = (chunk_fn, count)`` sums the
-    normal equations over ``count`` (a Python int) chunks of the residual, ``chunk_fn(y, i)`` giving
-    chunk ``i`` of ``residual_fn(y, args)`` (the chunks in order; see ``_normal_equations_chunked``).
+    keeps every iterate within those limits (projected steps); ``cost_floor``: the solve also stops
+    (successfully) at an accepted point whose ½‖r‖² is at or below it.
     """
     opt = make_solver(solver, rtol=rtol, atol=atol)
     if isinstance(opt, optx.AbstractMinimiser):
@@ -242,6 +243,55 @@ def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, 
     options = None
     if solver == "lm":
         options = {k: v for k, v in (("step_budget", step_budget), ("lambda_init", lambda_init), ("box", box),
-                                     ("chunks", chunks)) if v is not None}
+                                     ("cost_floor", cost_floor)) if v is not None}
     return optx.least_squares(residual_fn, opt, y0, args, options, max_steps=max_steps, throw=False)
 
+
+@cached_jit
+def _proposal(y, jtj, jtr, lam, box, max_step: float):
+    return lm_proposal(y, jtj, jtr, lam, box, max_step)
+
+
+@cached_jit
+def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m, cost_floor,
+               rtol: float, gtol: float, lambda_max: float):
+    return lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m, cost_floor,
+                        rtol=rtol, gtol=gtol, lambda_max=lambda_max)
+
+
+def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: float = 1e-6, lambda_init: float = 1e-3,
+                 box=None, cost_floor: Optional[float] = None, progress: Optional[Callable[[int, float], None]] = None,
+                 solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt()):
+    """:class:`NormalLevenbergMarquardt`, driven from the host, for normal equations that come from
+    ``normal(y) -> (½‖r‖², JᵀJ, Jᵀr)`` -- e.g. summed over chunks of samples, each chunk evaluated by
+    one compiled function of a fixed shape (so that any number of samples reuses it, and only one
+    chunk's Jacobian exists at a time).  The arithmetic is the solver's own (:func:`lm_proposal`,
+    :func:`lm_judgement`), step for step: the first step evaluates at y0.  ``m``: residual entries;
+    ``progress(step, cost)`` is called after every step.
+
+    Returns (y, cost, converged, steps, JᵀJ, Jᵀr, λ); converged: stopped on the solver's own tests
+    within ``steps`` steps.
+    """
+    dtype = y0.dtype
+    y = y0
+    p = y0.shape[0]
+    cost = jnp.asarray(jnp.inf, dtype)
+    jtj, jtr = jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype)
+    lam, nu = jnp.asarray(lambda_init, dtype), jnp.asarray(2.0, dtype)
+    m_arr = jnp.asarray(m, dtype)
+    floor = None if cost_floor is None else jnp.asarray(cost_floor, dtype)
+    done, n = False, 0
+    while not done and n < steps:
+        first = jnp.asarray(n == 0)
+        delta, y_try, chol_ok = _proposal(y, jtj, jtr, lam, box, solver.max_step)
+        cost_try, jtj_try, jtr_try = (jnp.asarray(x, dtype) for x in normal(y_try))
+        accept, lam, nu, terminate = _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu,
+                                                m_arr, floor, solver.rtol if rtol is None else rtol, solver.gtol,
+                                                solver.lambda_max)
+        if bool(accept):
+            y, cost, jtj, jtr = y_try, cost_try, jtj_try, jtr_try
+        n += 1
+        done = bool(terminate)
+        if progress is not None:
+            progress(n, float(cost))
+    return y, float(cost), done and bool(np.isfinite(float(cost))), n, jtj, jtr, float(lam)

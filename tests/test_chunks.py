@@ -1,77 +1,99 @@
-"""Normal equations summed over sample chunks (large captures) equal the one-pass ones, and an LM solve
-with chunks reaches the same optimum."""
+"""Every sample in chunks of the search's shape: the chunks cover each sample once, their summed normal
+equations equal the one-pass ones, the host-driven LM over them takes the traced LM's steps, and a fit
+refined over chunks reaches the truth."""
 
 from pathlib import Path
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import openpbr_fit as opf
-from openpbr_fit import _aot, _fit, _solvers
+from openpbr_fit import _fit, _solvers
 from openpbr_fit._reparam import Partition
 
 PLASTIC = Path(__file__).resolve().parents[1] / "data_synthetic" / "plastic"
-
+FREE = ("base_color", "specular_roughness", "specular_ior")
 
 
 @pytest.fixture(scope="module")
 def problem_parts():
     samples = opf.load_samples(PLASTIC).subsample(1000)
     truth = opf.Material.load(PLASTIC / "ground_truth.json").parameters
-    free = ("base_color", "specular_roughness", "specular_ior")
     obs = np.asarray(samples.observed)
     arrays = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
                   observed=obs, weight=_fit._weights(obs))
-    return truth, free, arrays
+    return samples, truth, arrays
 
 
-def _problem(truth, free, arrays, dtype):
+def _setup(truth, arrays, dtype, size):
     values = _fit._as_dtype_values(truth, dtype)
-    part = Partition(free, {k: v for k, v in values.items() if k not in free})
-    data = {k: jnp.asarray(np.asarray(v, dtype)) for k, v in arrays.items()}
+    part = Partition(FREE, {k: v for k, v in values.items() if k not in FREE})
     start = dict(values, base_color=jnp.asarray([0.3, 0.3, 0.3], dtype), specular_roughness=jnp.asarray(0.4, dtype))
-    return _fit._Problem(part, opf.structure_of(truth), **data), part.pack(start, dtype=dtype)
+    host = lambda a: jnp.asarray(np.asarray(a, dtype))  # noqa: E731
+    whole = _fit._Problem(part, opf.structure_of(truth), **{k: host(v) for k, v in arrays.items()})
+    chunks = _fit._Chunks(arrays, size, host)
+    return whole, chunks, part, part.pack(start, dtype=dtype)
 
 
-def test_chunked_normal_equations_match(problem_parts, monkeypatch):
-    monkeypatch.setattr(_fit, "CHUNK_SAMPLES", 300)  # 1000 samples: 4 chunks, the last overlapping
-    truth, free, arrays = problem_parts
+def test_chunks_cover_every_sample_once(problem_parts):
+    _, truth, arrays = problem_parts
     with jax.enable_x64(True):
-        problem, u = _problem(truth, free, arrays, np.float64)
-        assert (problem.chunk_size, problem.chunks) == (300, 4)
-        m = int(np.prod(problem.observed.shape))
-        whole = _solvers._normal_equations(lambda y, a: (problem(y), None), u, None)
-        parts = _solvers._normal_equations_chunked(lambda y, a: (problem(y, a), None), u, problem.chunks, m)
-        for a, b in zip(whole[:4], parts[:4]):
-            np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-14)
-        assert float(whole[1]) > 0
+        whole, chunks, part, u = _setup(truth, arrays, np.float64, 300)
+        assert chunks.starts == [0, 300, 600, 700]  # 1000 samples: the last chunk overlaps the one before
+        assert all(d["observed"].shape == (300, 3) for d in chunks.data)
+        # every sample's weight counts exactly once over the chunks
+        assert float(sum(np.sum(np.asarray(d["weight"]) > 0) for d in chunks.data)) == 3 * 1000
+        values = part.unpack(u)
+        np.testing.assert_allclose(chunks.predict(part, whole.structure, values),
+                                   np.asarray(whole.predict(values)), rtol=1e-12, atol=1e-15)
+        # summed normal equations = the one-pass ones
+        _, cost, jtj, jtr, _ = _solvers._normal_equations(lambda y, a: (whole(y), None), u, None)
+        cost_c, jtj_c = chunks.curvature(part, whole.structure, u)
+        assert float(cost) > 0
+        np.testing.assert_allclose(cost_c, float(cost), rtol=1e-10)
+        np.testing.assert_allclose(jtj_c, np.asarray(jtj), rtol=1e-10, atol=1e-14)
 
 
-def test_chunked_fit_reaches_the_same_optimum(problem_parts, monkeypatch):
-    """The fitter's own path (opf.fit -> _run -> the LM with chunks) on 1000 samples, whole and in 4 chunks."""
-    samples = opf.load_samples(PLASTIC).subsample(1000)
-    store = _aot.folder()
-    _aot.disable()  # the on-disk key does not see a patched constant
-    results = []
-    original = _fit._run.__wrapped__
-    try:
-        for chunk in (_fit.CHUNK_SAMPLES, 300):
-            monkeypatch.setattr(_fit, "CHUNK_SAMPLES", chunk)
-            # a new function object: traced anew (equinox caches its jit by the function)
-            monkeypatch.setattr(_fit, "_run", _aot.CachedJit(lambda *a, **k: original(*a, **k)))
-            calls = []
-            monkeypatch.setattr(_solvers, "_normal_equations_chunked",
-                                lambda *a, _f=_solvers._normal_equations_chunked: calls.append(a[2]) or _f(*a))
-            results.append(opf.fit(samples, structure="dielectric", multistart=False))
-            assert (not calls) if chunk > 1000 else (calls and set(calls) == {4})  # traced with 4 chunks
-    finally:
-        if store is not None:
-            _aot.enable(store)
-    whole, parts = results
-    assert whole.metrics["relative_rmse"] < 1e-4 and parts.metrics["relative_rmse"] < 1e-4
-    for name in ("base_color", "specular_roughness", "specular_ior"):
-        np.testing.assert_allclose(np.asarray(parts.parameters[name]), np.asarray(whole.parameters[name]),
-                                   atol=1e-4)
+def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
+    """Host-driven LM on chunk sums (``_run`` with a budget of one step per chunk, as the fitter does) and
+    the traced optimistix LM on all samples at once: the same iterates, step for step (float64)."""
+    _, truth, arrays = problem_parts
+    with jax.enable_x64(True):
+        whole, chunks, part, u0 = _setup(truth, arrays, np.float64, 300)
+        problems = chunks.problems(part, whole.structure)
+        one, lam0 = jnp.asarray(1), jnp.asarray(1e-3, jnp.float64)
+
+        def normal(u):
+            outs = [_fit._run(p, u, one, lam0, "lm", 100, 1e-9, 1e-10) for p in problems]
+            return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4]) for o in outs], axis=0),
+                    np.sum([np.asarray(o[6]) for o in outs], axis=0))
+
+        m = 3 * 1000
+        box = part.box(jnp.float64)
+        for steps in (3, 12):
+            u_h, cost_h, ok_h, n_h, jtj_h, _, _ = _solvers.solve_summed(
+                normal, u0, m, steps=steps, rtol=1e-9, box=box, cost_floor=0.5 * m * _fit.STOP_BELOW ** 2)
+            u_t, cost_t, _, n_t, jtj_t, _, _ = _fit._run(whole, u0, jnp.asarray(steps), lam0, "lm", 100, 1e-9, 1e-10)
+            assert n_h == int(n_t)
+            np.testing.assert_allclose(np.asarray(u_h), np.asarray(u_t), rtol=1e-8, atol=1e-10)
+            np.testing.assert_allclose(cost_h, float(cost_t), rtol=1e-8)
+            np.testing.assert_allclose(np.asarray(jtj_h), np.asarray(jtj_t), rtol=1e-8, atol=1e-12)
+        start_cost = normal(u0)[0]
+        assert cost_h < 1e-3 * start_cost  # and the steps do descend
+
+
+def test_fit_refined_over_chunks_reaches_the_truth(problem_parts, monkeypatch):
+    """opf.fit on 1000 samples with a search subset of 300: the refine runs over 4 chunks of 300."""
+    samples, truth, _ = problem_parts
+    monkeypatch.setattr(_fit, "SEARCH_SAMPLES", 300)
+    monkeypatch.setattr(_fit, "REFINE_BELOW", 0.0)  # always refine (noise-free data may skip it otherwise)
+    calls = []
+    original = _fit.solve_summed
+    monkeypatch.setattr(_fit, "solve_summed", lambda normal, *a, **k: calls.append(1) or original(normal, *a, **k))
+    res = opf.fit(samples, structure="dielectric", multistart=False)
+    assert calls, "the refine did not run over chunks"
+    assert res.samples_used == 1000 and res.metrics["relative_rmse"] < 1e-4
+    for name in FREE:
+        np.testing.assert_allclose(np.asarray(res.parameters[name]), np.asarray(truth[name]), atol=2e-3, rtol=2e-3)

@@ -127,7 +127,7 @@ def test_scaling_outputs_and_readme_untouched(scaling):
     for name in ("scaling_quick.csv", "scaling_quick.md", "scaling_quick.png"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     md = (out / "scaling_quick.md").read_text()
-    assert "summed over chunks" in md and "no row here" in md  # the quick rows are below the chunk limit
+    assert "summed over chunks" in md and "30000 samples: 5 chunks" in md  # 30000 samples: chunks of 6000
 
 
 def test_scaling_rows_complete_and_finite(scaling):
