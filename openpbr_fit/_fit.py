@@ -114,6 +114,13 @@ STOP_BELOW = REFINE_BELOW
 """An ``lm`` solve stops (converged) once its relative RMSE is at or below this: noise-free data fitted
 that closely; more steps change no parameter that the data determine by anything that matters (and
 the refine on all samples, with 5x the samples per step, would spend most of its steps there)."""
+REFINE_DIAG_FLOOR = 1e-5
+"""The refine's Marquardt scaling diag(JᵀJ) is floored at this fraction of its largest entry (the
+search's at ``_solvers.DIAG_FLOOR``).  At the search's optimum the directions that the data barely
+determine (e.g. a base lobe under a coat of the same IOR) have Jacobian columns of float32 rounding
+noise; scaled by their own tiny diagonal, the steps along them were large and every step was rejected
+(the coated capture's refine stopped at 7e-5 relative RMSE; with this floor it reaches 9e-6, with 1e-6 1.2e-5;
+floored so in the search too, at 1e-6, the thin-film capture's search chose a wrong structure)."""
 SCREEN_STEPS = 8
 """Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
 twice as many more, and only the lowest-cost one goes on to convergence (successive halving)."""
@@ -772,7 +779,7 @@ def fit(
 
             u, cost, ok, steps, jtj, _, _ = solve_summed(
                 normal, f0["u"], m, steps=max_steps, rtol=tol_r, box=f0["part"].box(jdt),
-                cost_floor=0.5 * m * STOP_BELOW ** 2, progress=progress)
+                cost_floor=0.5 * m * STOP_BELOW ** 2, progress=progress, diag_floor=REFINE_DIAG_FLOOR)
             why = "" if math.isfinite(cost) else "non-finite cost"
             out = Candidate(cand.base, cand.layers, cost, f0["part"].size, cand.bic, ok and not why, steps,
                             time.perf_counter() - t0, why)

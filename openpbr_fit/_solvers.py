@@ -74,16 +74,20 @@ def _normal_equations(fn, y, args):
     return r, 0.5 * jnp.sum(r * r), jtj, jtr, aux
 
 
+DIAG_FLOOR = 1e-12
+"""Marquardt's scaling diag(JᵀJ) is floored at this fraction of its largest entry (plus one)."""
+
+
 # The LM's arithmetic, as pure functions of the normal equations: the traced solver below and the
 # host-driven :func:`solve_summed` (normal equations summed over sample chunks) both use them.
 
-def lm_proposal(y, jtj, jtr, lam, box, max_step: float):
+def lm_proposal(y, jtj, jtr, lam, box, max_step: float, diag_floor: float = DIAG_FLOOR):
     """The damped step from y: ``(JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr`` by Cholesky, each coordinate clipped to
     ``±max_step``; with ``box = (lo, hi)`` an active set holds the coordinates on a limit whose descent
     points outwards, and the rest is projected onto the box.  Returns (δ, y + δ, Cholesky succeeded)."""
     dtype, p = jtj.dtype, y.shape[0]
     diag = jnp.diagonal(jtj)
-    scale = jnp.maximum(diag, jnp.asarray(1e-12, dtype) * (1.0 + jnp.max(diag)))
+    scale = jnp.maximum(diag, jnp.asarray(diag_floor, dtype) * (1.0 + jnp.max(diag)))
     a = jtj + lam * jnp.diag(scale)
     rhs = jtr
     if box is not None:
@@ -248,8 +252,8 @@ def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, 
 
 
 @cached_jit
-def _proposal(y, jtj, jtr, lam, box, max_step: float):
-    return lm_proposal(y, jtj, jtr, lam, box, max_step)
+def _proposal(y, jtj, jtr, lam, box, max_step: float, diag_floor: float):
+    return lm_proposal(y, jtj, jtr, lam, box, max_step, diag_floor)
 
 
 @cached_jit
@@ -261,7 +265,7 @@ def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu
 
 def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: float = 1e-6, lambda_init: float = 1e-3,
                  box=None, cost_floor: Optional[float] = None, progress: Optional[Callable[[int, float], None]] = None,
-                 solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt()):
+                 diag_floor: float = DIAG_FLOOR, solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt()):
     """:class:`NormalLevenbergMarquardt`, driven from the host, for normal equations that come from
     ``normal(y) -> (½‖r‖², JᵀJ, Jᵀr)`` -- e.g. summed over chunks of samples, each chunk evaluated by
     one compiled function of a fixed shape (so that any number of samples reuses it, and only one
@@ -283,7 +287,7 @@ def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: float = 1e-6
     done, n = False, 0
     while not done and n < steps:
         first = jnp.asarray(n == 0)
-        delta, y_try, chol_ok = _proposal(y, jtj, jtr, lam, box, solver.max_step)
+        delta, y_try, chol_ok = _proposal(y, jtj, jtr, lam, box, solver.max_step, diag_floor)
         cost_try, jtj_try, jtr_try = (jnp.asarray(x, dtype) for x in normal(y_try))
         accept, lam, nu, terminate = _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu,
                                                 m_arr, floor, solver.rtol if rtol is None else rtol, solver.gtol,
