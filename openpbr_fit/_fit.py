@@ -215,7 +215,7 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
     (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None).
     With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ and Jᵀr at u0 (its first step), which
-    :func:`_normal_summed` uses to sum the normal equations of any number of samples over chunks of one
+     the fit's refine uses to sum the normal equations of any number of samples over chunks of one
     shape (the same executable as the search's)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype),
@@ -700,8 +700,8 @@ def fit(
                 problem = _Problem(part, s, **data)
                 u0 = _packed(part, {n: x for n, x in _as_dtype_values(v, jdt).items() if n in fr},
                              np.dtype(jdt).name)
-                if u_start is not None and u_start.shape == u0.shape:
-                    u0 = u_start  # the search's own optimum (not clipped off the bounds again)
+                if u_start is not None and u_start[0] == fr:
+                    u0 = u_start[1]  # the search's own optimum (not clipped off the bounds again)
                 tc = time.perf_counter()
                 run = _solve_in_pieces(problem, u0, SCREEN_STEPS if screen else max_steps, solver, max_steps,
                                        tol_r, tol_a, jdt, None if screen else label, say, cancelled=cancelled)
@@ -863,7 +863,7 @@ def fit(
                 best = refine_summed(key, best)
             else:  # the stock solvers take one residual function: all samples at once
                 best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays_of(everything),
-                                     final=True, u_start=fitted[key]["u"])
+                                     final=True, u_start=(fitted[key]["part"].free, fitted[key]["u"]))
             best = dataclasses.replace(best, bic=search_cost.bic)
         f = fitted[key]
         part, u = f["part"], f["u"]
