@@ -428,8 +428,8 @@ class FitResult:
             ],
             "criterion": f"BIC = m log(max(2 cost / m, max(16 eps, {SIGNIFICANCE})^2)) + k log m, layer kept "
                          f"when BIC falls by > {BIC_MARGIN}; search on <= {SEARCH_SAMPLES} samples (multi-starts "
-                         f"screened for {SCREEN_STEPS} steps), refined on all unless the search's fit is already "
-                         f"at the dtype's rounding level",
+                         f"screened by {SCREEN_STEPS}-step lm runs), refined on all unless the search's fit is "
+                         f"already at the dtype's rounding level or reproduces every sample to {REFINE_BELOW:g}",
             "residual": "relative: (pred - obs) / (|obs| + 0.01 mean|obs_c| + 1e-6)",
             "warnings": list(self.warnings),
         }
@@ -681,7 +681,11 @@ def fit(
                 eff = {k: x for k, x in extra.items() if k in fr or k == "_fresh"}
                 unique.setdefault(tuple(sorted(eff.items())), eff)
             starts = list(unique.values())
-            screen = len(starts) > 1 and solver == "lm"
+            # several starts are screened by the lm solver's short runs (successive halving, below), whatever
+            # the solver: the stock ones run each solve to their own tolerance (a multi-start of full solves
+            # took 150 s on the plastic capture with gauss-newton); the named solver then solves from the best
+            screen = len(starts) > 1
+            screener = "lm" if screen else solver
             label = "+".join((base,) + tuple(layers)) + (" (all samples)" if final else "")
             cancelled = (lambda: False) if final or round_over is None else round_over.is_set
             runs = []
@@ -703,7 +707,7 @@ def fit(
                 if u_start is not None and u_start[0] == fr:
                     u0 = u_start[1]  # the search's own optimum (not clipped off the bounds again)
                 tc = time.perf_counter()
-                run = _solve_in_pieces(problem, u0, SCREEN_STEPS if screen else max_steps, solver, max_steps,
+                run = _solve_in_pieces(problem, u0, SCREEN_STEPS if screen else max_steps, screener, max_steps,
                                        tol_r, tol_a, jdt, None if screen else label, say, cancelled=cancelled)
                 if j == 0:
                     compile_spans.append((tc, time.perf_counter()))  # the first call includes the compile
@@ -716,13 +720,14 @@ def fit(
                 for run, part, problem, v in runs[:max(2, len(runs) // 4)]:
                     if not run[2]:
                         u, cost, ok, n, jtj, lam, _ = run
-                        more = _solve_in_pieces(problem, u, 2 * SCREEN_STEPS, solver, max_steps, tol_r, tol_a, jdt,
-                                                None, say, lam, cancelled)
+                        more = _solve_in_pieces(problem, u, 2 * SCREEN_STEPS, screener, max_steps, tol_r, tol_a,
+                                                jdt, None, say, lam, cancelled)
                         run = more[:3] + (n + more[3],) + more[4:]
                     kept.append((run, part, problem, v))
                 runs = sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
             (u, cost, ok, steps, jtj, lam, why), part, problem, v_start = runs[0]
-            if screen and not ok and not cancelled():  # the best screened start goes on to convergence
+            if screen and (not ok or solver != screener) and not cancelled():
+                # the best screened start goes on to convergence, with the named solver
                 u, cost, ok, more, jtj, lam, why = _solve_in_pieces(problem, u, max_steps - steps, solver, max_steps,
                                                                tol_r, tol_a, jdt, label, say, lam, cancelled)
                 steps += more

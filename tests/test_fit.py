@@ -209,3 +209,42 @@ def test_stock_gauss_newton_runs_finite_and_says_why_it_stopped(plastic):
     assert any("gauss-newton solver stopped" in w and "maximum number of steps" in w for w in r.warnings), r.warnings
     d = opf.fit(plastic, solver="dogleg", structure="dielectric", max_steps=60, multistart=False)
     assert np.isfinite(d.metrics["relative_rmse"]) and d.metrics["relative_rmse"] < 0.05
+
+
+def test_stock_solver_multistart_is_screened_by_lm_then_solved_by_it(plastic, plastic_fit, monkeypatch):
+    """With several starts, a stock solver's candidate is screened by short lm runs (each start's full
+    solve took minutes), and the named solver then solves from the best start."""
+    from openpbr_fit import _fit
+
+    calls = []
+    original = _fit._solve_in_pieces
+    monkeypatch.setattr(_fit, "_solve_in_pieces",
+                        lambda problem, u0, steps, solver, *a, **k: calls.append((solver, steps))
+                        or original(problem, u0, steps, solver, *a, **k))
+    r = opf.fit(plastic, solver="gauss-newton", structure="dielectric")
+    screening = [c for c in calls if c[1] == _fit.SCREEN_STEPS]
+    assert len(screening) == len(_fit.ROUGHNESS_STARTS) * len(_fit.ANISOTROPY_STARTS)
+    assert {s for s, _ in screening} == {"lm"}
+    assert calls[-1][0] == "gauss-newton"  # the final solve is the named solver's
+    assert r.solver == "gauss-newton" and r.metrics["relative_rmse"] < 1e-3
+    _check_recovered(r, PLASTIC)
+
+
+def test_command_does_not_wait_for_a_straggler_thread(tmp_path):
+    """``openpbr-fit`` (``_cli.run``) exits with the command's status once it is done, also while a
+    thread is still busy (a layer-round candidate still compiling records nothing)."""
+    import subprocess
+    import sys
+
+    script = (
+        "import threading, time\n"
+        "from openpbr_fit import _cli\n"
+        "def fake_main():\n"
+        "    threading.Thread(target=time.sleep, args=(600,)).start()\n"
+        "    print('done', flush=True)\n"
+        "    return 3\n"
+        "_cli.main = fake_main\n"
+        "_cli.run()\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 3 and proc.stdout.strip() == "done", proc.stderr
