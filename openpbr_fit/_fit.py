@@ -293,18 +293,20 @@ with a progress line after each."""
 
 def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: int, rtol: float, atol: float,
                      dtype, label: Optional[str], say: Callable[[str], None], damping: float = 1e-3,
-                     cancelled: Callable[[], bool] = lambda: False):
+                     cancelled: Callable[[], bool] = lambda: False, on_cost: Callable[[float], None] = lambda c: None):
     """Up to ``steps`` solver steps from u0; returns (u, cost, converged, steps, JᵀJ or None, damping, why)
     (why: '' or the reason the solver stopped unconverged, for the stock solvers).
 
     ``lm`` runs in pieces of :data:`PROGRESS_STEPS` steps (one compiled function: the budget and the
     damping are traced) and reports each piece through ``say`` when ``label`` is given; converged
     means that the solver stopped on its own tolerances before the budget ran out.  ``cancelled()``
-    is asked between pieces: when it says so the solve ends there, unconverged.
+    is asked between pieces: when it says so the solve ends there, unconverged; ``on_cost(cost)`` is
+    told the cost after every piece.
     """
     if solver != "lm":
         u, cost, result, n, jtj, _, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype),
                                           solver, max_steps, rtol, atol)
+        on_cost(float(cost))
         return u, float(cost), bool(result == optx.RESULTS.successful), int(n), jtj, damping, _stop_reason(result)
     done, u, t0 = 0, u0, time.perf_counter()
     while True:
@@ -312,6 +314,7 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
         u, cost, _, n, jtj, lam, _ = _run(problem, u, jnp.asarray(budget), jnp.asarray(damping, dtype), solver,
                                        max_steps, rtol, atol)
         done, cost, damping = done + int(n), float(cost), float(lam)
+        on_cost(cost)
         finished = int(n) < budget
         if finished or done >= steps or not math.isfinite(cost) or cancelled():
             why = "" if math.isfinite(cost) else "non-finite cost"
@@ -688,6 +691,13 @@ def fit(
             screener = "lm" if screen else solver
             label = "+".join((base,) + tuple(layers)) + (" (all samples)" if final else "")
             cancelled = (lambda: False) if final or round_over is None else round_over.is_set
+
+            def floor_watch(c: float) -> None:
+                # a solve only lowers its cost, so a start at the floor already decides the round: later
+                # candidates are skipped from now on, not only once this one has converged
+                if not final and round_over is not None and math.isfinite(c) and 2.0 * c / m_data <= variance_floor:
+                    round_over.set()
+
             runs = []
             for j, extra in enumerate(starts):
                 if j and cancelled():
@@ -708,7 +718,8 @@ def fit(
                     u0 = u_start[1]  # the search's own optimum (not clipped off the bounds again)
                 tc = time.perf_counter()
                 run = _solve_in_pieces(problem, u0, SCREEN_STEPS if screen else max_steps, screener, max_steps,
-                                       tol_r, tol_a, jdt, None if screen else label, say, cancelled=cancelled)
+                                       tol_r, tol_a, jdt, None if screen else label, say, cancelled=cancelled,
+                                       on_cost=floor_watch)
                 if j == 0:
                     compile_spans.append((tc, time.perf_counter()))  # the first call includes the compile
                 runs.append((run, part, problem, v))
@@ -721,7 +732,7 @@ def fit(
                     if not run[2]:
                         u, cost, ok, n, jtj, lam, _ = run
                         more = _solve_in_pieces(problem, u, 2 * SCREEN_STEPS, screener, max_steps, tol_r, tol_a,
-                                                jdt, None, say, lam, cancelled)
+                                                jdt, None, say, lam, cancelled, floor_watch)
                         run = more[:3] + (n + more[3],) + more[4:]
                     kept.append((run, part, problem, v))
                 runs = sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
@@ -729,7 +740,8 @@ def fit(
             if screen and (not ok or solver != screener) and not cancelled():
                 # the best screened start goes on to convergence, with the named solver
                 u, cost, ok, more, jtj, lam, why = _solve_in_pieces(problem, u, max_steps - steps, solver, max_steps,
-                                                               tol_r, tol_a, jdt, label, say, lam, cancelled)
+                                                               tol_r, tol_a, jdt, label, say, lam, cancelled,
+                                                               floor_watch)
                 steps += more
             if 2.0 * cost / m_data <= variance_floor and not final and round_over is not None:
                 round_over.set()  # below the floor: no other candidate of this round can beat it by the margin
