@@ -5,7 +5,10 @@
 Each capture is fitted twice in fresh processes with the CLI's default settings: first with an empty
 cache (cold: tracing and compiling included), then again (warm: JAX's persistent compilation cache and
 the fitter's stored executables, see openpbr_fit/_aot.py).  A warm run whose result differs from the
-cold one's is marked in the table.  The table gives the
+cold one's is marked in the table.  A third pass fits every capture once more, in the table's order,
+with one cache shared by all of them (a user fitting one capture after another): the compiled
+functions do not depend on a capture's size, so a capture whose structures an earlier one compiled
+runs warm.  The table gives the
 chosen structure against the true one (from ground_truth.json), the relative RMSE of the fitted
 images, the wall and compile times.  Writes experiments/results/bench_fit.md and the README section
 `fit-timing`.
@@ -63,9 +66,14 @@ def main(argv=None):
         names = ["plastic"]
     elif args.only:
         names = [n for n in names if n in args.only]
-    rows = ["| capture | true structure | chosen | relative RMSE | cold wall (compile) | warm wall |",
-            "|---|---|---|---|---|---|"]
+    rows = ["| capture | true structure | chosen | relative RMSE | cold wall (compile) | warm wall | "
+            "after the ones above (shared cache) |",
+            "|---|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory() as tmp:
+        shared = {}
+        for name in names if not args.quick else ():  # the shared-cache pass (first: nothing else is running)
+            shared[name] = run(Path(args.data) / name, Path(tmp) / "shared", Path(tmp) / f"{name}.json")
+            print(f"{name}: {shared[name]['wall']:.1f} s with the shared cache", flush=True)
         for name in names:
             folder = Path(args.data) / name
             gt = json.loads((folder / "ground_truth.json").read_text())
@@ -78,8 +86,11 @@ def main(argv=None):
             if warm is not None and (warm["structure"] != cold["structure"]
                                      or abs(warm["rel_rmse"] - cold["rel_rmse"]) > 1e-6 * max(cold["rel_rmse"], 1e-9)):
                 warm_text += f" (differs: {warm['structure']}, {warm['rel_rmse']:.2e})"
+            sh = shared.get(name)
+            sh_text = "-" if sh is None else f"{sh['wall']:.1f} s" + (
+                "" if sh["structure"] == cold["structure"] else f" (differs: {sh['structure']})")
             rows.append(f"| {name} | {truth} | {cold['structure']}{ok} | {cold['rel_rmse']:.2e} | "
-                        f"{cold['wall']:.1f} s ({cold['compile']:.1f} s) | {warm_text} |")
+                        f"{cold['wall']:.1f} s ({cold['compile']:.1f} s) | {warm_text} | {sh_text} |")
             print(rows[-1], flush=True)
     text = (f"{os.cpu_count()} CPU cores; `openpbr-fit fit FOLDER` with default settings, each run a fresh process.\n\n"
             + "\n".join(rows))
