@@ -110,10 +110,6 @@ chosen structure is then refined on all samples from the search's result (coarse
 REFINE_BELOW = 1e-5
 """The search's subset fit is not refined on all samples when it already reaches this relative RMSE on
 all of them (noise-free data fitted exactly: more samples cannot move it by anything that matters)."""
-STOP_BELOW = REFINE_BELOW
-"""An ``lm`` solve stops (converged) once its relative RMSE is at or below this: noise-free data fitted
-that closely; more steps change no parameter that the data determine by anything that matters (and
-the refine on all samples, with 5x the samples per step, would spend most of its steps there)."""
 REFINE_DIAG_FLOOR = 1e-5
 """The refine's Marquardt scaling diag(JᵀJ) is floored at this fraction of its largest entry (the
 search's at ``_solvers.DIAG_FLOOR``).  At the search's optimum the directions that the data barely
@@ -218,8 +214,7 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
      the fit's refine uses to sum the normal equations of any number of samples over chunks of one
     shape (the same executable as the search's)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
-                lambda_init=damping, box=problem.partition.box(u0.dtype),
-                cost_floor=0.5 * problem.observed.size * STOP_BELOW ** 2)
+                lambda_init=damping, box=problem.partition.box(u0.dtype))
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
         st = sol.stats
         return sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"]
@@ -795,8 +790,8 @@ def fit(
                     say(f"  {label}: step {n}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
 
             u, cost, ok, steps, jtj, _, _ = solve_summed(
-                normal, f0["u"], m, steps=max_steps, rtol=tol_r, box=f0["part"].box(jdt),
-                cost_floor=0.5 * m * STOP_BELOW ** 2, progress=progress, diag_floor=REFINE_DIAG_FLOOR)
+                normal, f0["u"], m, steps=max_steps, rtol=tol_r, box=f0["part"].box(jdt), progress=progress,
+                diag_floor=REFINE_DIAG_FLOOR)
             why = "" if math.isfinite(cost) else "non-finite cost"
             out = Candidate(cand.base, cand.layers, cost, f0["part"].size, cand.bic, ok and not why, steps,
                             time.perf_counter() - t0, why)

@@ -13,7 +13,7 @@
   (1999) update of λ from the gain ratio ρ (actual / predicted decrease of the cost);
 * a termination test that fits float32: stop on an accepted step whose relative cost
   decrease is below ``rtol`` and whose predicted decrease is below that too, or when the cost
-  reaches the dtype's precision floor (or the caller's ``cost_floor``), or when the gradient
+  reaches the dtype's precision floor, or when the gradient
   ``Jᵀr`` vanishes, or when λ has grown past ``lambda_max`` (no descent direction is left at this
   precision).
 
@@ -113,7 +113,7 @@ def lm_proposal(y, jtj, jtr, lam, box, max_step: float, diag_floor: float = DIAG
     return delta, y_try, chol_ok
 
 
-def lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m: int, cost_floor, *,
+def lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m: int, *,
                  rtol: float, gtol: float, lambda_max: float, norm: Callable = optx.max_norm):
     """Accept or reject the trial point of :func:`lm_proposal`, and update the damping (Nielsen 1999: from
     the gain ratio ρ of actual to predicted decrease).  ``first``: the start point's own evaluation (always
@@ -121,7 +121,7 @@ def lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, 
 
     * MINPACK-style, an accepted step changed the cost by less than ``rtol`` (relative) and the local model
       predicts no more than that either; or
-    * the cost is at the dtype's precision floor (½·m·(16 eps)²) or at ``cost_floor`` (None: none); or
+    * the cost is at the dtype's precision floor (½·m·(16 eps)²); or
     * the gradient Jᵀr vanishes; or the damping ran away past ``lambda_max`` (no descent direction is left).
     """
     dtype = jtj.dtype
@@ -139,8 +139,6 @@ def lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, 
     jtr_new = jnp.where(accept, jtr_try, jtr)
     eps = jnp.finfo(dtype).eps
     at_floor = cost_new <= 0.5 * m * (16.0 * eps) ** 2
-    if cost_floor is not None:  # the caller's "good enough" (e.g. noise-free data fitted far below any use)
-        at_floor = at_floor | (cost_new <= cost_floor)
     stalled = lam_new > lambda_max
     flat_gradient = norm(jtr_new) <= gtol * (1.0 + cost_new)
     return accept, lam_new, nu_new, converged | at_floor | stalled | flat_gradient
@@ -182,7 +180,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations(fn, y_try, args)
         accept, lam, nu, terminate = lm_judgement(
             first, chol_ok, delta, state.cost, state.jtj, state.jtr, cost_try, jtr_try, state.lam, state.nu,
-            r_try.shape[0], options.get("cost_floor"), rtol=self.rtol, gtol=self.gtol, lambda_max=self.lambda_max,
+            r_try.shape[0], rtol=self.rtol, gtol=self.gtol, lambda_max=self.lambda_max,
             norm=self.norm)
         pick = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
         state = _LMState(
@@ -227,15 +225,14 @@ def make_solver(name: str = "lm", rtol: float = 1e-6, atol: float = 1e-8):
 
 
 def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, rtol: float = 1e-6,
-          atol: float = 1e-8, step_budget=None, lambda_init=None, box=None, cost_floor=None):
+          atol: float = 1e-8, step_budget=None, lambda_init=None, box=None):
     """Minimise ½‖residual_fn(y, args)‖² from y0 with the named solver; returns the optimistix Solution.
 
     ``residual_fn(y, args) -> r`` (any shape).  Does not raise when the solver fails; inspect
     ``solution.result`` (``optimistix.RESULTS.successful`` or not).  ``lm`` only, both may be traced
     values (changing them does not recompile): ``step_budget`` ends the solve after that many steps,
     below ``max_steps``; ``lambda_init`` replaces the solver's initial damping; ``box = (lo, hi)``
-    keeps every iterate within those limits (projected steps); ``cost_floor``: the solve also stops
-    (successfully) at an accepted point whose ½‖r‖² is at or below it.
+    keeps every iterate within those limits (projected steps).
     """
     opt = make_solver(solver, rtol=rtol, atol=atol)
     if isinstance(opt, optx.AbstractMinimiser):
@@ -246,8 +243,8 @@ def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, 
         return optx.minimise(objective, opt, y0, args, max_steps=max_steps, throw=False)
     options = None
     if solver == "lm":
-        options = {k: v for k, v in (("step_budget", step_budget), ("lambda_init", lambda_init), ("box", box),
-                                     ("cost_floor", cost_floor)) if v is not None}
+        options = {k: v for k, v in (("step_budget", step_budget), ("lambda_init", lambda_init), ("box", box))
+                   if v is not None}
     return optx.least_squares(residual_fn, opt, y0, args, options, max_steps=max_steps, throw=False)
 
 
@@ -257,14 +254,14 @@ def _proposal(y, jtj, jtr, lam, box, max_step: float, diag_floor: float):
 
 
 @cached_jit
-def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m, cost_floor,
+def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m,
                rtol: float, gtol: float, lambda_max: float):
-    return lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m, cost_floor,
+    return lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m,
                         rtol=rtol, gtol=gtol, lambda_max=lambda_max)
 
 
 def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: float = 1e-6, lambda_init: float = 1e-3,
-                 box=None, cost_floor: Optional[float] = None, progress: Optional[Callable[[int, float], None]] = None,
+                 box=None, progress: Optional[Callable[[int, float], None]] = None,
                  diag_floor: float = DIAG_FLOOR, solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt()):
     """:class:`NormalLevenbergMarquardt`, driven from the host, for normal equations that come from
     ``normal(y) -> (½‖r‖², JᵀJ, Jᵀr)`` -- e.g. summed over chunks of samples, each chunk evaluated by
@@ -283,14 +280,13 @@ def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: float = 1e-6
     jtj, jtr = jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype)
     lam, nu = jnp.asarray(lambda_init, dtype), jnp.asarray(2.0, dtype)
     m_arr = jnp.asarray(m, dtype)
-    floor = None if cost_floor is None else jnp.asarray(cost_floor, dtype)
     done, n = False, 0
     while not done and n < steps:
         first = jnp.asarray(n == 0)
         delta, y_try, chol_ok = _proposal(y, jtj, jtr, lam, box, solver.max_step, diag_floor)
         cost_try, jtj_try, jtr_try = (jnp.asarray(x, dtype) for x in normal(y_try))
         accept, lam, nu, terminate = _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu,
-                                                m_arr, floor, solver.rtol if rtol is None else rtol, solver.gtol,
+                                                m_arr, solver.rtol if rtol is None else rtol, solver.gtol,
                                                 solver.lambda_max)
         if bool(accept):
             y, cost, jtj, jtr = y_try, cost_try, jtj_try, jtr_try

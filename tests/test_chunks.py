@@ -72,16 +72,17 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
 
         m = 3 * 1000
         box = part.box(jnp.float64)
-        for steps in (3, 12):
-            u_h, cost_h, ok_h, n_h, jtj_h, _, _ = _solvers.solve_summed(
-                normal, u0, m, steps=steps, rtol=1e-9, box=box, cost_floor=0.5 * m * _fit.STOP_BELOW ** 2)
+        # (compared before the solve reaches float64's rounding level: there the two sums' last bits decide
+        # when the relative-decrease test passes)
+        for steps in (3, 6):
+            u_h, cost_h, ok_h, n_h, jtj_h, _, _ = _solvers.solve_summed(normal, u0, m, steps=steps, rtol=1e-9, box=box)
             u_t, cost_t, _, n_t, jtj_t, _, _ = _fit._run(whole, u0, jnp.asarray(steps), lam0, "lm", 100, 1e-9, 1e-10)
             assert n_h == int(n_t)
             np.testing.assert_allclose(np.asarray(u_h), np.asarray(u_t), rtol=1e-8, atol=1e-10)
             np.testing.assert_allclose(cost_h, float(cost_t), rtol=1e-8)
             np.testing.assert_allclose(np.asarray(jtj_h), np.asarray(jtj_t), rtol=1e-8, atol=1e-12)
         start_cost = normal(u0)[0]
-        assert cost_h < 1e-3 * start_cost  # and the steps do descend
+        assert cost_h < 1e-10 * start_cost  # and the steps do descend, to the noise-free optimum
 
 
 def test_fit_refined_over_chunks_reaches_the_truth(problem_parts, monkeypatch):
