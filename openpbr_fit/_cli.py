@@ -201,19 +201,10 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 def run() -> None:
-    """The ``openpbr-fit`` command: :func:`main`, then exit.  A structure-search candidate that a
-    layer round no longer needs may still be compiling in its thread (an XLA compile cannot be
-    interrupted; it records nothing, see ``_fit._gather_round``): the process does not wait for it
-    once the outputs are written and closed."""
-    import os
-    import threading
-
-    rc = main()
-    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(rc)
-    sys.exit(rc)
+    """The ``openpbr-fit`` command: :func:`main`, then exit with its status.  (A layer-round candidate that
+    is still compiling when the fit ends is waited for: its compiled solve is stored, so that the next run
+    does not compile it again beside its own refine.)"""
+    sys.exit(main())
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -228,23 +228,3 @@ def test_stock_solver_multistart_is_screened_by_lm_then_solved_by_it(plastic, pl
     assert calls[-1][0] == "gauss-newton"  # the final solve is the named solver's
     assert r.solver == "gauss-newton" and r.metrics["relative_rmse"] < 1e-3
     _check_recovered(r, PLASTIC)
-
-
-def test_command_does_not_wait_for_a_straggler_thread(tmp_path):
-    """``openpbr-fit`` (``_cli.run``) exits with the command's status once it is done, also while a
-    thread is still busy (a layer-round candidate still compiling records nothing)."""
-    import subprocess
-    import sys
-
-    script = (
-        "import threading, time\n"
-        "from openpbr_fit import _cli\n"
-        "def fake_main():\n"
-        "    threading.Thread(target=time.sleep, args=(600,)).start()\n"
-        "    print('done', flush=True)\n"
-        "    return 3\n"
-        "_cli.main = fake_main\n"
-        "_cli.run()\n"
-    )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 3 and proc.stdout.strip() == "done", proc.stderr
