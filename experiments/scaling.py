@@ -190,12 +190,9 @@ def child(cfg: Dict[str, Any]) -> Dict[str, Any]:
         chunks = _fit._Chunks(arrays, _fit.SEARCH_SAMPLES, lambda a: jnp.asarray(np.asarray(a, dtype=jdt)))
         problems = chunks.problems(part, structure_of(v))
         u = part.pack(v, dtype=jdt)
-        one, lam0 = jnp.asarray(1), jnp.asarray(1e-3, jdt)
 
         def step(_, y):
-            outs = [_fit._run(p, y, one, lam0, "lm", 100, 1e-5, 1e-6) for p in problems]
-            return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4]) for o in outs], axis=0),
-                    np.sum([np.asarray(o[6]) for o in outs], axis=0))
+            return _fit._summed_normal_equations(problems, y, "lm", 100, 1e-5, 1e-6)
 
         def forward(_, y):
             return chunks.predict(part, structure_of(v), part.unpack(y))

@@ -115,7 +115,7 @@ REFINE_DIAG_FLOOR = 1e-5
 search's at ``_solvers.DIAG_FLOOR``).  At the search's optimum the directions that the data barely
 determine (e.g. a base lobe under a coat of the same IOR) have Jacobian columns of float32 rounding
 noise; scaled by their own tiny diagonal, the steps along them were large and every step was rejected
-(the coated capture's refine stopped at 7e-5 relative RMSE; with this floor it reaches 9e-6, with 1e-6 1.2e-5;
+(unfloored, the coated capture's refine stopped at 7e-5 relative RMSE; with this floor it reaches 3e-6;
 floored so in the search too, at 1e-6, the thin-film capture's search chose a wrong structure)."""
 SCREEN_STEPS = 8
 """Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
@@ -211,7 +211,7 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
     (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None).
     With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ and Jᵀr at u0 (its first step), which
-     the fit's refine uses to sum the normal equations of any number of samples over chunks of one
+ the fit's refine uses to sum the normal equations of any number of samples over chunks of one
     shape (the same executable as the search's)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype))
@@ -220,6 +220,16 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
         return sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"]
     r = problem(sol.value)
     return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping, None
+
+
+def _summed_normal_equations(problems: Sequence[_Problem], u, solver: str, max_steps: int, rtol: float,
+                             atol: float):
+    """(½‖r‖², JᵀJ, Jᵀr) at u summed over ``problems`` (chunks of one shape), each from ``_run`` with a
+    budget of one step: the same executable as the search's solve of that shape (``lm``)."""
+    one, lam0 = jnp.asarray(1), jnp.asarray(1e-3, u.dtype)
+    outs = [_run(p, u, one, lam0, solver, max_steps, rtol, atol) for p in problems]  # all dispatched, then read
+    return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4], dtype=float) for o in outs], axis=0),
+            np.sum([np.asarray(o[6], dtype=float) for o in outs], axis=0))
 
 
 def _stop_reason(result) -> str:
@@ -688,8 +698,9 @@ def fit(
             cancelled = (lambda: False) if final or round_over is None else round_over.is_set
 
             def floor_watch(c: float) -> None:
-                # a solve only lowers its cost, so a start at the floor already decides the round: later
-                # candidates are skipped from now on, not only once this one has converged
+                # below the floor no other candidate of this round can beat this one by the margin; a solve
+                # only lowers its cost, so a start at the floor already decides the round (every cost of
+                # this candidate's solves comes through here)
                 if not final and round_over is not None and math.isfinite(c) and 2.0 * c / m_data <= variance_floor:
                     round_over.set()
 
@@ -738,8 +749,6 @@ def fit(
                                                                tol_r, tol_a, jdt, label, say, lam, cancelled,
                                                                floor_watch)
                 steps += more
-            if 2.0 * cost / m_data <= variance_floor and not final and round_over is not None:
-                round_over.set()  # below the floor: no other candidate of this round can beat it by the margin
             if not final and search_over.is_set():
                 return None  # a straggler of a finished round (see _gather_round): its result is not used
             k = part.size
@@ -778,12 +787,9 @@ def fit(
             problems = chunks.problems(f0["part"], f0["structure"])
             label = cand.label + " (all samples)"
             t0 = time.perf_counter()
-            one, lam0 = jnp.asarray(1), jnp.asarray(1e-3, jdt)
 
             def normal(u):
-                outs = [_run(p, u, one, lam0, solver, max_steps, tol_r, tol_a) for p in problems]  # all dispatched
-                return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4], dtype=float) for o in outs], axis=0),
-                        np.sum([np.asarray(o[6], dtype=float) for o in outs], axis=0))
+                return _summed_normal_equations(problems, u, solver, max_steps, tol_r, tol_a)
 
             def progress(n, cost):
                 if n % PROGRESS_STEPS == 0:

@@ -260,7 +260,7 @@ def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu
                         rtol=rtol, gtol=gtol, lambda_max=lambda_max)
 
 
-def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: float = 1e-6, lambda_init: float = 1e-3,
+def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: Optional[float] = None, lambda_init: float = 1e-3,
                  box=None, progress: Optional[Callable[[int, float], None]] = None,
                  diag_floor: float = DIAG_FLOOR, solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt()):
     """:class:`NormalLevenbergMarquardt`, driven from the host, for normal equations that come from
@@ -268,7 +268,7 @@ def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: float = 1e-6
     one compiled function of a fixed shape (so that any number of samples reuses it, and only one
     chunk's Jacobian exists at a time).  The arithmetic is the solver's own (:func:`lm_proposal`,
     :func:`lm_judgement`), step for step: the first step evaluates at y0.  ``m``: residual entries;
-    ``progress(step, cost)`` is called after every step.
+    ``progress(step, cost)`` is called after every step; ``rtol`` None: the solver's.
 
     Returns (y, cost, converged, steps, JᵀJ, Jᵀr, λ); converged: stopped on the solver's own tests
     within ``steps`` steps.

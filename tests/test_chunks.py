@@ -63,12 +63,10 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
     with jax.enable_x64(True):
         whole, chunks, part, u0 = _setup(truth, arrays, np.float64, 300)
         problems = chunks.problems(part, whole.structure)
-        one, lam0 = jnp.asarray(1), jnp.asarray(1e-3, jnp.float64)
+        lam0 = jnp.asarray(1e-3, jnp.float64)
 
         def normal(u):
-            outs = [_fit._run(p, u, one, lam0, "lm", 100, 1e-9, 1e-10) for p in problems]
-            return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4]) for o in outs], axis=0),
-                    np.sum([np.asarray(o[6]) for o in outs], axis=0))
+            return _fit._summed_normal_equations(problems, u, "lm", 100, 1e-9, 1e-10)
 
         m = 3 * 1000
         box = part.box(jnp.float64)
