@@ -2,10 +2,17 @@
 
     python experiments/reference_captures.py [--captures DIR] [--no-fit] [--out DIR]
 
-1. Render each capture's ground truth with our BSDF and compare with its images (relative RMSE over
-   the used pixels of all images: sqrt(sum (ours - ref)^2 / sum ref^2)); target <= 2 % each.
+1. Render each capture's ground truth with our BSDF and compare with its images; target <= 2 % each.
 2. Fit each capture with the default settings of `openpbr-fit fit` (structure search included) and
-   record the fitted parameters beside the truth and the fitted images' relative RMSE.
+   record the fitted parameters beside the truth and the fitted images' errors.
+
+Two measures of an image error, over the used pixels of all images:
+* image rel. RMSE, sqrt(sum (ours - ref)^2 / sum ref^2): dominated by the brightest pixels;
+* per-pixel rel. RMSE, the fit's own ``relative_rmse`` (each pixel's error divided by its value plus
+  1 % of the image mean, see ``openpbr_fit._fit``): every pixel counts alike, which is what the fit
+  minimises.
+A renderer difference confined to dim pixels shows in the second only, and a fit that trades the
+highlight for the dim pixels shows in the first.
 
 Writes experiments/results/reference_captures.md and the README sections `reference-render` and
 `reference-fit`.
@@ -26,6 +33,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import openpbr_fit as opf  # noqa: E402
 from _readme import replace_section  # noqa: E402
+from openpbr_fit._fit import _metrics  # noqa: E402  (the fit's own per-image and overall measures)
 
 DEFAULT = ROOT.parent / "shared" / "reference" / "captures"
 SHOWN = ("base_metalness", "base_color", "base_diffuse_roughness", "specular_color", "specular_roughness",
@@ -41,31 +49,34 @@ def _fmt(v):
     return f"{v:.3f}"
 
 
+def image_rmse(predicted, observed):
+    """sqrt(sum (ours - ref)^2 / sum ref^2)."""
+    return float(np.sqrt(np.sum((predicted - observed) ** 2) / np.sum(observed ** 2)))
+
+
 def render_table(folders):
-    rows = ["| capture | used pixels x images | relative RMSE of our render | within 2 % |", "|---|---|---|---|"]
+    rows = ["| capture | used pixels x images | image rel. RMSE of our render | per-pixel rel. RMSE | "
+            "image rel. RMSE within 2 % |", "|---|---|---|---|---|"]
     for folder in folders:
         truth = opf.Material.load(folder / "ground_truth.json")
         ours = opf.render_capture(truth, folder)
         samples = opf.load_capture(folder)
-        num = den = 0.0
+        obs = np.asarray(samples.observed, dtype=float)
+        pred = np.zeros_like(obs)
         for k in range(len(samples.meta.files)):
             sel = samples.image == k
-            mine = ours["images"][k].reshape(-1, 3)[samples.pixel[sel]]
-            num += float(np.sum((mine - samples.observed[sel]) ** 2))
-            den += float(np.sum(samples.observed[sel] ** 2))
-        rel = (num / den) ** 0.5
-        rows.append(f"| {folder.name} | {len(samples)} | {100 * rel:.3f} % | {'yes' if rel <= 0.02 else 'NO'} |")
+            pred[sel] = ours["images"][k].reshape(-1, 3)[samples.pixel[sel]]
+        rel = image_rmse(pred, obs)
+        per_pixel = _metrics(samples, obs, pred)[0]["relative_rmse"]
+        rows.append(f"| {folder.name} | {len(samples)} | {100 * rel:.3f} % | {100 * per_pixel:.3f} % | "
+                    f"{'yes' if rel <= 0.02 else 'NO'} |")
         print(rows[-1], flush=True)
     return "\n".join(rows)
 
 
-def image_rmse(result):
-    obs = np.asarray(result.samples.observed)
-    return float(np.sqrt(np.sum((result.predicted - obs) ** 2) / np.sum(obs ** 2)))
-
-
 def fit_table(folders):
-    rows = ["| capture | structure | image rel. RMSE | wall (compile) | parameter: fitted / truth |", "|---|---|---|---|---|"]
+    rows = ["| capture | structure | image rel. RMSE | per-pixel rel. RMSE | wall (compile) | "
+            "parameter: fitted / truth |", "|---|---|---|---|---|---|"]
     for folder in folders:
         truth = opf.Material.load(folder / "ground_truth.json").parameters
         t0 = time.perf_counter()
@@ -75,7 +86,9 @@ def fit_table(folders):
         for name in SHOWN:
             if name in r.free or truth[name] != r.parameters[name]:
                 diffs.append(f"{name} {_fmt(r.parameters[name])} / {_fmt(truth[name])}")
-        rows.append(f"| {folder.name} | {r.candidate.label} | {100 * image_rmse(r):.3f} % | "
+        rel = image_rmse(r.predicted, np.asarray(r.samples.observed, dtype=float))
+        rows.append(f"| {folder.name} | {r.candidate.label} | {100 * rel:.3f} % | "
+                    f"{100 * r.metrics['relative_rmse']:.3f} % | "
                     f"{wall:.0f} s ({r.compile_time:.0f} s) | {'; '.join(diffs)} |")
         print(rows[-1], flush=True)
     return "\n".join(rows)

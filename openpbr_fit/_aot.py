@@ -115,6 +115,17 @@ def _prepare_backend() -> None:
     jax.jit(jnp.linalg.cholesky).lower(np.eye(2, dtype=np.float32))
 
 
+def device_array(x, dtype=None):
+    """``x`` as a jax array, converted on the host (numpy) and placed with ``jax.device_put``.
+
+    An eager ``jnp.asarray`` / ``jnp.zeros`` compiles a small XLA computation (``stage``,
+    ``convert_element_type``, ``broadcast_in_dim``) for every new shape in every process, and those are
+    too quick for JAX's persistent cache to keep: a warm fit compiled about fifteen of them."""
+    import numpy as np
+
+    return jax.device_put(np.asarray(x, dtype=dtype))
+
+
 def _aval_text(x) -> str:
     return f"{x.dtype}{tuple(x.shape)}{'w' if getattr(x, 'weak_type', False) else ''}"
 
@@ -290,4 +301,4 @@ def cached_jit(fn: Callable) -> CachedJit:
     return CachedJit(fn)
 
 
-__all__ = ["cached_jit", "CachedJit", "enable", "disable", "folder", "fingerprint", "spans"]
+__all__ = ["cached_jit", "CachedJit", "device_array", "enable", "disable", "folder", "fingerprint", "spans"]

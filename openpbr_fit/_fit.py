@@ -70,7 +70,7 @@ from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from ._reparam import Partition, as_python, near_bound
 from ._solvers import SOLVERS, _normal_equations, solve, solve_summed
 from . import _aot
-from ._aot import cached_jit
+from ._aot import cached_jit, device_array
 
 LAYERS = ("coat", "fuzz", "thin_film", "emission", "anisotropic")
 """Optional layers the structure search may add to a base."""
@@ -226,7 +226,7 @@ def _summed_normal_equations(problems: Sequence[_Problem], u, solver: str, max_s
                              atol: float):
     """(½‖r‖², JᵀJ, Jᵀr) at u summed over ``problems`` (chunks of one shape), each from ``_run`` with a
     budget of one step: the same executable as the search's solve of that shape (``lm``)."""
-    one, lam0 = jnp.asarray(1), jnp.asarray(1e-3, u.dtype)
+    one, lam0 = device_array(1, np.int32), device_array(1e-3, u.dtype)
     outs = [_run(p, u, one, lam0, solver, max_steps, rtol, atol) for p in problems]  # all dispatched, then read
     return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4], dtype=float) for o in outs], axis=0),
             np.sum([np.asarray(o[6], dtype=float) for o in outs], axis=0))
@@ -280,7 +280,7 @@ def _film_starts(problem: "_Problem", values: Mapping[str, Any], dtype) -> List[
     weight), and the LM starts at the two best optical thicknesses with three IORs each."""
     grid = np.array([(n, d) for n in FILM_GRID_IOR for d in FILM_GRID_THICKNESS])
     v = _as_dtype_values({**values, "thin_film_weight": 1.0}, dtype)
-    costs = np.asarray(_grid_costs(problem, v, ("thin_film_ior", "thin_film_thickness"), jnp.asarray(grid, dtype)))
+    costs = np.asarray(_grid_costs(problem, v, ("thin_film_ior", "thin_film_thickness"), device_array(grid, dtype)))
     optical = grid[:, 0] * grid[:, 1]
     best: List[float] = []
     for i in np.argsort(np.where(np.isfinite(costs), costs, np.inf)):
@@ -309,15 +309,15 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
     told the cost after every piece.
     """
     if solver != "lm":
-        u, cost, result, n, jtj, _, _ = _run(problem, u0, jnp.asarray(max_steps + 1), jnp.asarray(damping, dtype),
-                                          solver, max_steps, rtol, atol)
+        u, cost, result, n, jtj, _, _ = _run(problem, u0, device_array(max_steps + 1, np.int32),
+                                          device_array(damping, dtype), solver, max_steps, rtol, atol)
         on_cost(float(cost))
         return u, float(cost), bool(result == optx.RESULTS.successful), int(n), jtj, damping, _stop_reason(result)
     done, u, t0 = 0, u0, time.perf_counter()
     while True:
         budget = min(PROGRESS_STEPS if label else steps, steps - done)
-        u, cost, _, n, jtj, lam, _ = _run(problem, u, jnp.asarray(budget), jnp.asarray(damping, dtype), solver,
-                                       max_steps, rtol, atol)
+        u, cost, _, n, jtj, lam, _ = _run(problem, u, device_array(budget, np.int32), device_array(damping, dtype),
+                                       solver, max_steps, rtol, atol)
         done, cost, damping = done + int(n), float(cost), float(lam)
         on_cost(cost)
         finished = int(n) < budget
@@ -566,7 +566,7 @@ def _as_dtype_values(values: Mapping[str, Any], dtype) -> Dict[str, Any]:
         if PARAMETERS[k].type == "boolean":
             out[k] = bool(x)
         else:
-            out[k] = jnp.asarray(np.asarray(x, dtype=dtype))  # converted on the host: no XLA call
+            out[k] = device_array(x, dtype)  # converted on the host: no XLA call
     return out
 
 
@@ -630,7 +630,7 @@ def fit(
         weights_all = _weights(obs)
 
         def host(a):  # converted with numpy: an eager jnp conversion compiles an XLA call per process
-            return jnp.asarray(np.asarray(a, dtype=jdt))
+            return device_array(a, jdt)
 
         columns = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
                        observed=obs, weight=weights_all)
@@ -779,17 +779,20 @@ def fit(
             out.update({k: x for k, x in f["start"].items() if k not in f["part"].free})
             return out
 
-        def refine_summed(key, cand: Candidate) -> Candidate:
-            """The chosen structure's ``lm`` solve on every sample, from the search's optimum: the normal
-            equations are summed over the chunks, each evaluated by the search's own compiled solve (one
-            step: an evaluation at u), and the LM steps are taken on the host (``solve_summed``)."""
+        def normal_of(key):
+            """u -> (½‖r‖², JᵀJ, Jᵀr) over every sample for the structure ``key`` (its partition): summed over
+            the chunks, each evaluated by the search's own compiled solve (one step: an evaluation at u)."""
+            problems = chunks.problems(fitted[key]["part"], fitted[key]["structure"])
+            return lambda u: _summed_normal_equations(problems, u, solver, max_steps, tol_r, tol_a)
+
+        def refine_summed(key, cand: Candidate, at_u=None) -> Candidate:
+            """The chosen structure's ``lm`` solve on every sample, from the search's optimum (``at_u``: the
+            normal equations there, when already evaluated); the LM steps are taken on the host
+            (``solve_summed``)."""
             f0 = fitted[key]
-            problems = chunks.problems(f0["part"], f0["structure"])
+            normal = normal_of(key)
             label = cand.label + " (all samples)"
             t0 = time.perf_counter()
-
-            def normal(u):
-                return _summed_normal_equations(problems, u, solver, max_steps, tol_r, tol_a)
 
             def progress(n, cost):
                 if n % PROGRESS_STEPS == 0:
@@ -797,7 +800,7 @@ def fit(
 
             u, cost, ok, steps, jtj, _, _ = solve_summed(
                 normal, f0["u"], m, steps=max_steps, rtol=tol_r, box=f0["part"].box(jdt), progress=progress,
-                diag_floor=REFINE_DIAG_FLOOR)
+                diag_floor=REFINE_DIAG_FLOOR, at_y0=at_u)
             why = "" if math.isfinite(cost) else "non-finite cost"
             out = Candidate(cand.base, cand.layers, cost, f0["part"].size, cand.bic, ok and not why, steps,
                             time.perf_counter() - t0, why)
@@ -871,14 +874,20 @@ def fit(
         # refine the chosen structure on every sample, from the search's values -- unless the subset
         # fit is already at the dtype's rounding level (more samples cannot change what it found)
         refined = coarse and 2.0 * best.cost / m_search > (16.0 * float(jnp.finfo(jdt).eps)) ** 2
+        at_u = None
         if refined:  # ... or unless its values already fit every sample to REFINE_BELOW (noise-free data)
-            r_full = (chunks.predict(fitted[key]["part"], fitted[key]["structure"],
-                                     _as_dtype_values(values_of(key), jdt)) - obs) * weights_all
-            refined = not float(np.mean(r_full ** 2)) <= REFINE_BELOW ** 2
+            if solver == "lm":  # the normal equations at u over all samples: also the refine's first step
+                at_u = normal_of(key)(fitted[key]["u"])
+                cost_all = at_u[0]
+            else:
+                r_full = (chunks.predict(fitted[key]["part"], fitted[key]["structure"],
+                                         _as_dtype_values(values_of(key), jdt)) - obs) * weights_all
+                cost_all = 0.5 * float(np.sum(r_full ** 2))
+            refined = not 2.0 * cost_all / m <= REFINE_BELOW ** 2
         if refined:
             search_cost = best
             if solver == "lm":
-                best = refine_summed(key, best)
+                best = refine_summed(key, best, at_u)
             else:  # the stock solvers take one residual function: all samples at once
                 best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays_of(everything),
                                      final=True, u_start=(fitted[key]["part"].free, fitted[key]["u"]))

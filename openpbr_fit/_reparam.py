@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._aot import device_array
 from ._disable import disabled as _disabled
 from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, ParameterSpec
 
@@ -220,7 +221,8 @@ class Partition(eqx.Module):
             a, b = u_limits(n)
             lo += [a] * PARAMETERS[n].channels
             hi += [b] * PARAMETERS[n].channels
-        return jnp.asarray(lo, dtype=dtype), jnp.asarray(hi, dtype=dtype)
+        dtype = jnp.result_type(float) if dtype is None else dtype
+        return device_array(lo, dtype), device_array(hi, dtype)
 
     def pack(self, values: Mapping[str, Any], dtype=None):
         """The unconstrained vector u of the free parameters' values (a 1-D jax array)."""

@@ -36,7 +36,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Bool, Float, Int
 
-from ._aot import cached_jit
+from ._aot import cached_jit, device_array
 
 SOLVERS = ("lm", "optx-lm", "gauss-newton", "dogleg", "bfgs")
 """Names accepted by :func:`make_solver` (and ``openpbr-fit fit --solver``)."""
@@ -262,13 +262,15 @@ def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu
 
 def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: Optional[float] = None, lambda_init: float = 1e-3,
                  box=None, progress: Optional[Callable[[int, float], None]] = None,
-                 diag_floor: float = DIAG_FLOOR, solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt()):
+                 diag_floor: float = DIAG_FLOOR, solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt(),
+                 at_y0=None):
     """:class:`NormalLevenbergMarquardt`, driven from the host, for normal equations that come from
     ``normal(y) -> (½‖r‖², JᵀJ, Jᵀr)`` -- e.g. summed over chunks of samples, each chunk evaluated by
     one compiled function of a fixed shape (so that any number of samples reuses it, and only one
     chunk's Jacobian exists at a time).  The arithmetic is the solver's own (:func:`lm_proposal`,
     :func:`lm_judgement`), step for step: the first step evaluates at y0.  ``m``: residual entries;
-    ``progress(step, cost)`` is called after every step; ``rtol`` None: the solver's.
+    ``progress(step, cost)`` is called after every step; ``rtol`` None: the solver's; ``at_y0``: ``normal(y0)``
+    when the caller has it already (the first step's evaluation, at y0 itself, is then not repeated).
 
     Returns (y, cost, converged, steps, JᵀJ, Jᵀr, λ); converged: stopped on the solver's own tests
     within ``steps`` steps.
@@ -276,15 +278,19 @@ def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: Optional[flo
     dtype = y0.dtype
     y = y0
     p = y0.shape[0]
-    cost = jnp.asarray(jnp.inf, dtype)
-    jtj, jtr = jnp.zeros((p, p), dtype), jnp.zeros((p,), dtype)
-    lam, nu = jnp.asarray(lambda_init, dtype), jnp.asarray(2.0, dtype)
-    m_arr = jnp.asarray(m, dtype)
+    # host values go to the compiled steps through device_array (no eager XLA calls in the loop)
+    cost = device_array(np.inf, dtype)
+    jtj, jtr = device_array(np.zeros((p, p)), dtype), device_array(np.zeros((p,)), dtype)
+    lam, nu = device_array(lambda_init, dtype), device_array(2.0, dtype)
+    m_arr = device_array(m, dtype)
     done, n = False, 0
     while not done and n < steps:
-        first = jnp.asarray(n == 0)
+        first = device_array(n == 0)
         delta, y_try, chol_ok = _proposal(y, jtj, jtr, lam, box, solver.max_step, diag_floor)
-        cost_try, jtj_try, jtr_try = (jnp.asarray(x, dtype) for x in normal(y_try))
+        # the first step is an evaluation at y0 itself (Jᵀr = 0 there: no step), unless the box moved it
+        known = (at_y0 if n == 0 and at_y0 is not None and np.array_equal(np.asarray(y_try), np.asarray(y0))
+                 else None)
+        cost_try, jtj_try, jtr_try = (device_array(x, dtype) for x in (known if known is not None else normal(y_try)))
         accept, lam, nu, terminate = _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu,
                                                 m_arr, solver.rtol if rtol is None else rtol, solver.gtol,
                                                 solver.lambda_max)
