@@ -142,7 +142,8 @@ def airy_reflectance(cos_i, n1, n2, n3_re, n3_im, thickness_nm, wavelengths_nm):
     """Unpolarised reflectance of a smooth film (medium 2) between medium 1 and a base (medium 3).
 
     cos_i: cosine of incidence in medium 1, in [0, 1]; n1, n2: real IORs of the outside and the film;
-    n3 = n3_re + i n3_im: base IOR (n3_im >= 0; 0 for a dielectric); thickness_nm: film thickness;
+    n3 = n3_re + i n3_im: base IOR (n3_im >= 0; None for a real IOR, a dielectric: the same values as 0, by a
+    shorter path); thickness_nm: film thickness;
     wavelengths_nm: wavelength(s).  All arguments broadcast together (RGB: pass (..., 3) arrays or
     (..., 1) scalars against a (3,) wavelength array).  Returns the broadcast shape.
     """
@@ -162,21 +163,32 @@ def airy_reflectance(cos_i, n1, n2, n3_re, n3_im, thickness_nm, wavelengths_nm):
     r12_s = _safe_rdiv(a1 - a2, a1 + a2)
     r12_p = _safe_rdiv(b1 - b2, b1 + b2)
 
-    # inner interface 2 -> 3 (n3 complex): cos3^2 = 1 - (n2/n3)^2 sin2^2
+    # inner interface 2 -> 3: cos3^2 = 1 - (n2/n3)^2 sin2^2
     s2_sq_c = jnp.clip(s2_sq, 0.0, 1.0)
-    inv_re, inv_im = _cdiv(n2, jnp.zeros_like(n3_re), n3_re, n3_im)  # n2 / n3
-    q_re, q_im = _cmul(inv_re, inv_im, inv_re, inv_im)
-    c3_re, c3_im = _csqrt(1.0 - q_re * s2_sq_c, -q_im * s2_sq_c)
-    # decaying branch: Im(n3 cos3) >= 0
-    flip = (n3_re * c3_im + n3_im * c3_re) < 0.0
-    c3_re = jnp.where(flip, -c3_re, c3_re)
-    c3_im = jnp.where(flip, -c3_im, c3_im)
+    if n3_im is None:
+        # real n3 (a dielectric base): cos3 is real, or purely imaginary beyond total internal reflection
+        # at the base; the decaying branch Im(n3 cos3) >= 0 is the one with Im(cos3) >= 0.  The same
+        # values as the complex path with n3_im = 0, in fewer operations.
+        ratio23 = _safe_rdiv(n2, n3_re)
+        x = 1.0 - ratio23 * ratio23 * s2_sq_c
+        c3_re = safe_sqrt(jnp.maximum(x, 0.0))
+        c3_im = safe_sqrt(jnp.maximum(-x, 0.0))
+        n3c3_re, n3c3_im = n3_re * c3_re, n3_re * c3_im
+        n3c2_re, n3c2_im = n3_re * c2, 0.0
+    else:
+        inv_re, inv_im = _cdiv(n2, jnp.zeros_like(n3_re), n3_re, n3_im)  # n2 / n3
+        q_re, q_im = _cmul(inv_re, inv_im, inv_re, inv_im)
+        c3_re, c3_im = _csqrt(1.0 - q_re * s2_sq_c, -q_im * s2_sq_c)
+        # decaying branch: Im(n3 cos3) >= 0
+        flip = (n3_re * c3_im + n3_im * c3_re) < 0.0
+        c3_re = jnp.where(flip, -c3_re, c3_re)
+        c3_im = jnp.where(flip, -c3_im, c3_im)
+        n3c3_re, n3c3_im = _cmul(n3_re, n3_im, c3_re, c3_im)
+        n3c2_re, n3c2_im = n3_re * c2, n3_im * c2
 
     # s: (n2 c2 - n3 c3) / (n2 c2 + n3 c3)
-    n3c3_re, n3c3_im = _cmul(n3_re, n3_im, c3_re, c3_im)
     r23_s = _cdiv(a2 - n3c3_re, -n3c3_im, a2 + n3c3_re, n3c3_im)
     # p: (n3 c2 - n2 c3) / (n3 c2 + n2 c3)
-    n3c2_re, n3c2_im = n3_re * c2, n3_im * c2
     n2c3_re, n2c3_im = n2 * c3_re, n2 * c3_im
     r23_p = _cdiv(n3c2_re - n2c3_re, n3c2_im - n2c3_im, n3c2_re + n2c3_re, n3c2_im + n2c3_im)
 
@@ -243,7 +255,7 @@ def thin_film_dielectric(cos_i, film_ior, thickness_um, base_ior, outside_ior=1.
     n1 = outside_ior[..., None]
     n2 = film_ior[..., None]
     d_nm = thickness_um[..., None] * 1000.0
-    airy = airy_reflectance(c, n1, n2, base3, jnp.zeros_like(base3), d_nm, _wavelengths(dtype))
+    airy = airy_reflectance(c, n1, n2, base3, None, d_nm, _wavelengths(dtype))
     plain = fresnel_dielectric(jnp.clip(c, 0.0, 1.0), base3 / n1)
     w = thin_film_presence(thickness_um)[..., None]
     out = plain + (airy - plain) * w
