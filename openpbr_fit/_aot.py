@@ -21,6 +21,7 @@ written atomically, so a crash leaves no half-written file behind.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
 import os
@@ -49,6 +50,41 @@ MAX_BYTES = 1 << 30
 """The store keeps at most this many bytes of entries: after a write, the least recently used ones
 (by modification time, refreshed on every load) are removed down to 3/4 of it (entries of an older
 version of the package are never used again and go first)."""
+
+
+class Cancelled(Exception):
+    """Raised in a thread whose :func:`cancel_when` check says its work is no longer wanted: by a call of a
+    :class:`CachedJit` function, and between the trace, the lowering and the XLA compile of a build."""
+
+
+_CANCEL = threading.local()
+_BUILDING: set = set()
+"""Idents of the threads inside a build now (see :func:`is_building`)."""
+
+
+@contextlib.contextmanager
+def cancel_when(check: Callable[[], bool], before_build: Optional[Callable[[], None]] = None):
+    """Within this block, in this thread, a compiled function's call (and each stage of a build) first asks
+    ``check()`` and raises :class:`Cancelled` when it is true.  An XLA compile cannot be interrupted once
+    begun; this stops the work of a thread before its next trace, lowering, compile or run.
+    ``before_build()``, when given, is called before a build begins: it may wait, or raise Cancelled."""
+    previous = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
+    _CANCEL.check, _CANCEL.before_build = check, before_build
+    try:
+        yield
+    finally:
+        _CANCEL.check, _CANCEL.before_build = previous
+
+
+def _check_cancelled() -> None:
+    check = getattr(_CANCEL, "check", None)
+    if check is not None and check():
+        raise Cancelled()
+
+
+def is_building(ident: int) -> bool:
+    """Whether the thread ``ident`` (``threading.get_ident()``) is building a compiled function now."""
+    return ident in _BUILDING
 
 
 def enable(folder) -> Path:
@@ -178,9 +214,22 @@ class CachedJit:
         # another process fails with "Function ... not found" (measured with jaxlib 0.10.2).  Two of
         # our functions can lower to the same module (e.g. a prediction for two partitions).
         flat.__name__ = f"openpbr_fit_{self._fn.__name__}_{secrets.token_hex(6)}"
+        gate = getattr(_CANCEL, "before_build", None)
+        if gate is not None:
+            gate()
+        me = threading.get_ident()
         t0 = time.perf_counter()
-        compiled = jax.jit(flat).lower(*leaves).compile()
-        _SPANS.append((t0, time.perf_counter(), "build"))
+        _BUILDING.add(me)
+        try:
+            _check_cancelled()
+            traced = jax.jit(flat).trace(*leaves)
+            _check_cancelled()
+            lowered = traced.lower()
+            _check_cancelled()
+            compiled = lowered.compile()
+        finally:
+            _BUILDING.discard(me)
+            _SPANS.append((t0, time.perf_counter(), "build"))
         return _Entry(compiled, box[0])
 
     def _load(self, path: Path, n_in: int) -> Optional[_Entry]:
@@ -228,6 +277,7 @@ class CachedJit:
         _evict(path.parent, MAX_BYTES)
 
     def __call__(self, *args, **kwargs):
+        _check_cancelled()
         store = _FOLDER
         if store is None:
             return self._jit(*args, **kwargs)
@@ -301,4 +351,4 @@ def cached_jit(fn: Callable) -> CachedJit:
     return CachedJit(fn)
 
 
-__all__ = ["cached_jit", "CachedJit", "device_array", "enable", "disable", "folder", "fingerprint", "spans"]
+__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "device_array", "is_building", "enable", "disable", "folder", "fingerprint", "spans"]

@@ -657,9 +657,24 @@ def fit(
         record_lock = threading.Lock()
         search_over = threading.Event()  # set when the search has chosen: later candidates record nothing
 
-        def run_candidate(*args, **kwargs):
+        def run_candidate(base: str, layers: Tuple[str, ...], *args, **kwargs):
             with jax.enable_x64(dtype == "float64"):  # a thread-local setting: worker threads need it too
-                return fit_candidate(*args, **kwargs)
+                seat = kwargs.get("round_over")
+                if seat is None:
+                    return fit_candidate(base, layers, *args, **kwargs)
+                # a round's candidate stops as soon as one queued before it reaches the floor: before its
+                # next compiled call, and between the stages of a build (its trace, lowering and compile);
+                # a build of its waits while one queued before it is solving (see _Round.hold_build)
+                seat.begin()
+                try:
+                    with _aot.cancel_when(seat.is_set, seat.hold_build):
+                        return fit_candidate(base, layers, *args, **kwargs)
+                except _aot.Cancelled:
+                    say(f"{'+'.join((base,) + tuple(layers)):40s} stopped: a candidate queued before it reached "
+                        "the floor")
+                    return None
+                finally:
+                    seat.end()
 
         def fit_candidate(base: str, layers: Tuple[str, ...], warm: Mapping[str, Any], starts: Sequence[Dict],
                           from_data: bool = False, data=None, final: bool = False, u_start=None,
@@ -1060,10 +1075,47 @@ class _Round:
 
     def __init__(self, n: int):
         self._reached = [False] * n
+        self._threads: Dict[int, int] = {}  # queue position -> ident of the thread fitting it now
+        self._cold = False  # a candidate of this round has begun a build
         self._lock = threading.Lock()
 
     def seat(self, j: int) -> "_Seat":
         return _Seat(self, j)
+
+    def begin(self, j: int) -> None:
+        with self._lock:
+            self._threads[j] = threading.get_ident()
+
+    def end(self, j: int) -> None:
+        with self._lock:
+            self._threads.pop(j, None)
+
+    def solving_before(self, j: int) -> bool:
+        """Whether a candidate queued before ``j`` is running and not building a compiled function."""
+        with self._lock:
+            idents = [t for k, t in self._threads.items() if k < j]
+        return any(not _aot.is_building(t) for t in idents)
+
+    def hold_build(self, j: int, poll: float = 0.02) -> None:
+        """Called before candidate ``j`` begins a build: raise :class:`_aot.Cancelled` once one queued before
+        it has reached the floor; in a round that has built nothing yet, wait while one queued before it is
+        solving.
+
+        In a warm process every candidate loads its executables from disk and the round's solves end
+        within a second or two: a later candidate whose executable is missing (a cold run stopped it
+        before it was built) would otherwise trace and compile it beside those solves and slow them, and
+        then likely be stopped.  In a cold round the candidates' XLA compiles overlap in the threads, as
+        they should: there nothing waits."""
+        while True:
+            if self.reached_before(j):
+                raise _aot.Cancelled()
+            with self._lock:
+                cold = self._cold
+            if cold or not self.solving_before(j):
+                with self._lock:
+                    self._cold = True
+                return
+            time.sleep(poll)
 
     def reached_before(self, j: int) -> bool:
         with self._lock:
@@ -1092,13 +1144,23 @@ class _Seat:
     def set(self) -> None:
         self.round.mark(self.index)
 
+    def begin(self) -> None:
+        self.round.begin(self.index)
+
+    def end(self) -> None:
+        self.round.end(self.index)
+
+    def hold_build(self) -> None:
+        self.round.hold_build(self.index)
+
 
 def _gather_round(futures, rnd: _Round, poll: float = 0.05) -> list:
     """The results of a layer round's candidates (futures, in queue order; see :class:`_Round`).  Once the
     first candidate that reached the floor and every one before it have finished, the round is decided:
-    later candidates that have not started are cancelled, and later ones still running (compiling) are
-    not waited for -- an XLA compile cannot be interrupted, so such a straggler finishes in its thread,
-    overlapping the refine, and records nothing."""
+    later candidates that have not started are cancelled, and later ones still running are not waited for:
+    they stop before their next compiled call or build stage (``_aot.cancel_when``), but an XLA compile
+    cannot be interrupted, so a straggler inside one finishes it in its thread, overlapping the refine,
+    and records nothing."""
     while True:
         first = rnd.first()
         keep = futures if first is None else futures[:first + 1]

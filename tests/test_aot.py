@@ -197,3 +197,40 @@ def test_least_recently_used_entries_are_evicted(store, monkeypatch):
     f(np.eye(3, dtype=np.float32), b, 3.0)
     left = {p.name for p in store.glob("*.exe")}
     assert old.name not in left and len(left) == 2
+
+
+TRACED = {}
+
+
+def _traced_flag(x, scale=2.0):
+    TRACED["traced"] = True  # runs at trace time only
+    return x * scale
+
+
+def test_cancelled_before_a_call_and_between_build_stages(store):
+    x = np.arange(3, dtype=np.float32)
+    f = _aot.CachedJit(_traced_flag)
+    TRACED.clear()
+    with _aot.cancel_when(lambda: True):
+        with pytest.raises(_aot.Cancelled):
+            f(x)
+    assert TRACED == {} and list(store.glob("*.exe")) == []
+    # a check that turns true while the function is traced: stopped before the lowering and compile
+    with _aot.cancel_when(lambda: TRACED.get("traced", False)):
+        with pytest.raises(_aot.Cancelled):
+            f(x)
+    assert TRACED == {"traced": True}
+    assert list(store.glob("*.exe")) == []  # nothing half-built was stored
+    np.testing.assert_array_equal(np.asarray(f(x)), 2.0 * x)  # outside the block it builds and runs
+    assert len(list(store.glob("*.exe"))) == 1
+
+
+def test_before_build_gate_runs_before_builds_only(store):
+    x = np.ones(2, dtype=np.float32)
+    f = _aot.CachedJit(_traced_flag)
+    gate = []
+    with _aot.cancel_when(lambda: False, before_build=lambda: gate.append(_aot.is_building(0))):
+        f(x, 3.0)
+        f(x, 3.0)  # a hit in memory: no build, no gate
+        _aot.CachedJit(_traced_flag)(x, 3.0)  # loaded from disk: no build either
+    assert gate == [False]

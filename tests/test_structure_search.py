@@ -118,3 +118,49 @@ def test_a_decided_round_waits_for_earlier_candidates():
         futures = [pool.submit(earlier, rnd.seat(0)), pool.submit(floor_reached, rnd.seat(1))]
         got = _gather_round(futures, rnd, poll=0.01)
     assert got == ["earlier", "floor"]
+
+
+def test_a_build_waits_beside_an_earlier_solve_only_in_a_round_that_built_nothing():
+    """_Round.hold_build: in a round that has built nothing (a warm process), a later candidate's build waits
+    while an earlier one is solving, and is cancelled once that one reaches the floor; once the round has
+    built something, builds do not wait."""
+    import threading
+    import time as _time
+
+    from openpbr_fit import _aot
+    from openpbr_fit._fit import _Round
+
+    rnd = _Round(2)
+    first, second = rnd.seat(0), rnd.seat(1)
+    solving, outcome = threading.Event(), []
+
+    def earlier():
+        first.begin()
+        solving.set()
+        _time.sleep(0.3)  # "solving" (not building)
+        first.set()  # reaches the floor
+        first.end()
+
+    t = threading.Thread(target=earlier)
+    t.start()
+    solving.wait(10)
+    t0 = _time.perf_counter()
+    try:
+        second.hold_build()
+        outcome.append("built")
+    except _aot.Cancelled:
+        outcome.append("cancelled")
+    waited = _time.perf_counter() - t0
+    t.join()
+    assert outcome == ["cancelled"]
+    assert waited > 0.1  # it waited for the earlier solve instead of building beside it
+
+    cold = _Round(3)
+    cold.seat(0).hold_build()  # nothing before it: builds at once, and the round is now cold
+    cold.seat(0).begin()  # ... and it is solving now
+    t0 = _time.perf_counter()
+    cold.seat(2).hold_build()  # a cold round: no waiting beside the earlier solve
+    assert _time.perf_counter() - t0 < 0.1
+    cold.seat(0).set()
+    with pytest.raises(_aot.Cancelled):
+        cold.seat(1).hold_build()
