@@ -886,6 +886,12 @@ def fit(
         pool.shutdown(wait=False, cancel_futures=True)
         key = (best.base, tuple(sorted(best.layers)))
         m_search = int(arrays_search["observed"].size)
+        # the functions the results below need for the chosen structure (its prediction, unpacking and
+        # dx/du) are built in a thread beside the refine, whose time is spent in XLA with the GIL released
+        f_chosen = fitted[key]
+        ready = _in_thread(lambda: (_prediction(chunks.problems(f_chosen["part"], f_chosen["structure"])[0],
+                                                _as_dtype_values(values_of(key), jdt)),
+                                    _dx_du(f_chosen["part"], f_chosen["u"])), dtype == "float64")
         # refine the chosen structure on every sample, from the search's values -- unless the subset
         # fit is already at the dtype's rounding level (more samples cannot change what it found)
         refined = coarse and 2.0 * best.cost / m_search > (16.0 * float(jnp.finfo(jdt).eps)) ** 2
@@ -907,6 +913,7 @@ def fit(
                 best = run_candidate(best.base, best.layers, values_of(key), [{}], data=arrays_of(everything),
                                      final=True, u_start=(fitted[key]["part"].free, fitted[key]["u"]))
             best = dataclasses.replace(best, bic=search_cost.bic)
+        ready.result()
         f = fitted[key]
         part, u = f["part"], f["u"]
         values = values_of(key)
@@ -1170,6 +1177,24 @@ def _gather_round(futures, rnd: _Round, poll: float = 0.05) -> list:
     for fut in futures[len(keep):]:
         fut.cancel()
     return [fut.result() for fut in keep if not fut.cancelled()]
+
+
+def _in_thread(fn: Callable[[], Any], x64: bool):
+    """Run ``fn`` in a daemon thread (with the caller's 64-bit setting, which is thread-local); returns a
+    future whose ``result()`` waits for it and re-raises what it raised."""
+    from concurrent.futures import Future
+
+    done: Future = Future()
+
+    def body():
+        try:
+            with jax.enable_x64(x64):
+                done.set_result(fn())
+        except BaseException as exc:  # noqa: BLE001 - handed to the waiting thread
+            done.set_exception(exc)
+
+    threading.Thread(target=body, name="openpbr-fit-results", daemon=True).start()
+    return done
 
 
 def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: np.ndarray) -> bool:
