@@ -3,16 +3,27 @@
 Names follow OpenColorIO / MaterialX.  Matrices come from colour-science (its sRGB / Rec.709 and
 ACEScg colourspace definitions) with the Bradford chromatic adaptation between their white points,
 as in the OpenColorIO ACES configs and MaterialX's ``lin_rec709`` -> ``acescg`` transform.
+
+The matrix is computed by colour-science once and kept as data (``data/colour_matrices.json``): importing
+colour-science takes about 0.9 s here (its package imports its plotting module, and with it matplotlib),
+which every sRGB or Rec.709 capture paid in each process.  ``python -m openpbr_fit._colour`` computes it
+again and rewrites the file; the tests compare the stored matrix with colour-science's.
 """
 
 from __future__ import annotations
 
+import json
+import os
+import tempfile
 import warnings
 from functools import lru_cache
+from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
 import numpy as np
+
+MATRICES_FILE = Path(__file__).parent / "data" / "colour_matrices.json"
 
 COLOR_SPACES: Mapping[str, str] = MappingProxyType({
     "lin_ap1": "lin_ap1",
@@ -42,17 +53,37 @@ def canonical(name: Any) -> str:
     return COLOR_SPACES[name]
 
 
+def compute_rec709_to_acescg() -> np.ndarray:
+    """Linear Rec.709 / sRGB -> ACEScg, computed by colour-science (Bradford adaptation D65 -> ACES white)."""
+    colour = _colour()
+    m = colour.matrix_RGB_to_RGB(colour.RGB_COLOURSPACES["sRGB"], colour.RGB_COLOURSPACES["ACEScg"],
+                                 chromatic_adaptation_transform="Bradford")
+    return np.asarray(m, dtype=np.float64)
+
+
 @lru_cache(maxsize=None)
 def matrix_to_acescg(name: str) -> np.ndarray:
     """3x3 matrix M with rgb_acescg = M @ rgb_linear; ``srgb_texture`` means its linear (decoded) values."""
     if canonical(name) == "lin_ap1":
         return np.eye(3)
-    colour = _colour()
-    m = colour.matrix_RGB_to_RGB(colour.RGB_COLOURSPACES["sRGB"], colour.RGB_COLOURSPACES["ACEScg"],
-                                 chromatic_adaptation_transform="Bradford")
-    m = np.asarray(m, dtype=np.float64)
+    m = np.asarray(json.loads(MATRICES_FILE.read_text())["rec709_to_acescg"], dtype=np.float64)
     m.setflags(write=False)
     return m
+
+
+def write_matrices(path: Path = MATRICES_FILE) -> Path:
+    """Compute the stored matrices with colour-science and write them (atomically) to ``path``."""
+    colour = _colour()
+    data = {"format": 1, "source": f"colour-science {colour.__version__}: matrix_RGB_to_RGB(sRGB, ACEScg, "
+                                   "chromatic_adaptation_transform='Bradford')",
+            "rec709_to_acescg": compute_rec709_to_acescg().tolist()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(data, f, indent=1)
+        f.write("\n")
+    os.replace(tmp, path)
+    return path
 
 
 def srgb_decode(v) -> np.ndarray:
@@ -67,3 +98,7 @@ def srgb_encode(x) -> np.ndarray:
     """The inverse of :func:`srgb_decode` for x >= 0 (values below 0 are clipped)."""
     x = np.clip(np.asarray(x, dtype=np.float64), 0.0, None)
     return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+if __name__ == "__main__":  # python -m openpbr_fit._colour: recompute data/colour_matrices.json
+    print(write_matrices())

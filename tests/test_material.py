@@ -6,6 +6,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from openpbr_fit import Material, MaterialFileError, MaterialWarning, ParameterError, PARAMETERS
@@ -195,3 +196,19 @@ def test_convert_command_both_ways(tmp_path, capsys):
     assert main(["convert", str(out_json), str(out_mtlx)]) == 2  # exists, no --force
     assert "--force" in capsys.readouterr().err
     assert main(["convert", str(out_json), str(out_mtlx), "--force"]) == 0
+
+
+def test_stored_colour_matrix_is_colour_sciences():
+    """data/colour_matrices.json (read at run time) holds what colour-science computes, and the runtime path
+    does not import colour-science."""
+    import subprocess
+    import sys
+
+    from openpbr_fit import _colour
+
+    np.testing.assert_allclose(_colour.matrix_to_acescg("lin_rec709"), _colour.compute_rec709_to_acescg(),
+                               rtol=0, atol=1e-15)
+    code = ("import sys, openpbr_fit._colour as c; c.matrix_to_acescg('srgb_texture'); "
+            "print('colour' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
