@@ -5,7 +5,8 @@
 For each structure (diffuse-only, plastic, metal, coated, fuzzy, thin-film, full opaque) and dtype
 (float32, float64): samples/s of evaluate_bsdf (jit, N direction pairs), samples/s of the dense
 forward-mode Jacobian with respect to every free float/colour parameter of that structure, and the
-compile time of each.  Writes experiments/results/bench_bsdf.md and the README section
+compile time of each (the rates are the fastest of three timed runs after the compiling one; the compile time
+is the first run's time less that).  Writes experiments/results/bench_bsdf.md and the README section
 `bsdf-throughput`.  ``--only`` / ``--dtype`` restrict the run to some structures / dtypes (repeatable; e.g.
 ``--only "full opaque" --dtype float32``): such a partial run writes DIR/bench_bsdf_partial.md and leaves the
 README alone, as ``--quick`` does (DIR/bench_bsdf_quick.md).
@@ -81,7 +82,7 @@ def bench(name, material, n, dtype):
         ev = jax.jit(value)
         jac = jax.jit(jax.jacfwd(lambda u, a, b: value(u, a, b).ravel()))
         c_ev, t_ev = _time(ev, u0, wo, wi)
-        c_j, t_j = _time(jac, u0, wo, wi, repeat=1)
+        c_j, t_j = _time(jac, u0, wo, wi, repeat=3)
     return dict(structure=name, dtype=dtype, params=part.size, eval_rate=n / t_ev, jac_rate=n / t_j,
                 compile_eval=c_ev, compile_jac=c_j)
 

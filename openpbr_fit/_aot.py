@@ -351,4 +351,5 @@ def cached_jit(fn: Callable) -> CachedJit:
     return CachedJit(fn)
 
 
-__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "device_array", "is_building", "enable", "disable", "folder", "fingerprint", "spans"]
+__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "device_array", "is_building", "enable", "disable",
+           "folder", "fingerprint", "spans"]

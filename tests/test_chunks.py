@@ -75,13 +75,23 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
         # when the relative-decrease test passes)
         for steps in (3, 6):
             u_h, cost_h, ok_h, n_h, jtj_h, _, _ = _solvers.solve_summed(normal, u0, m, steps=steps, rtol=1e-9, box=box)
-            u_t, cost_t, _, n_t, jtj_t, _, _ = _fit._run(whole, u0, device_array(steps, np.int32), lam0, "lm", 100, 1e-9, 1e-10)
+            u_t, cost_t, _, n_t, jtj_t, _, _ = _fit._run(whole, u0, device_array(steps, np.int32), lam0, "lm", 100,
+                                                         1e-9, 1e-10)
             assert n_h == int(n_t)
             np.testing.assert_allclose(np.asarray(u_h), np.asarray(u_t), rtol=1e-8, atol=1e-10)
             np.testing.assert_allclose(cost_h, float(cost_t), rtol=1e-8)
             np.testing.assert_allclose(np.asarray(jtj_h), np.asarray(jtj_t), rtol=1e-8, atol=1e-12)
         start_cost = normal(u0)[0]
         assert cost_h < 1e-10 * start_cost  # and the steps do descend, to the noise-free optimum
+        # the normal equations at y0, when the caller has them (the fitter's REFINE_BELOW check), are the
+        # first step's evaluation: the same iterates with one evaluation fewer
+        calls = []
+        counted = lambda u: calls.append(1) or normal(u)  # noqa: E731
+        u_a, cost_a, _, n_a, _, _, _ = _solvers.solve_summed(counted, u0, m, steps=6, rtol=1e-9, box=box,
+                                                             at_y0=normal(u0))
+        assert n_a == n_h and len(calls) == n_h - 1
+        np.testing.assert_array_equal(np.asarray(u_a), np.asarray(u_h))
+        assert cost_a == cost_h
 
 
 def test_fit_refined_over_chunks_reaches_the_truth(problem_parts, monkeypatch):
