@@ -5,8 +5,8 @@
 For each structure (diffuse-only, plastic, metal, coated, fuzzy, thin-film, full opaque) and dtype
 (float32, float64): samples/s of evaluate_bsdf (jit, N direction pairs), samples/s of the dense
 forward-mode Jacobian with respect to every free float/colour parameter of that structure, and the
-compile time of each (the rates are the fastest of three timed runs after the compiling one; the compile time
-is the first run's time less that).  Writes experiments/results/bench_bsdf.md and the README section
+compile time of each, each structure and dtype in a fresh process (the rates are the fastest of ten timed evaluations and five timed Jacobians after the compiling
+run: this machine's speed varies with its other load; the compile time is the first run's time less that).  Writes experiments/results/bench_bsdf.md and the README section
 `bsdf-throughput`.  ``--only`` / ``--dtype`` restrict the run to some structures / dtypes (repeatable; e.g.
 ``--only "full opaque" --dtype float32``): such a partial run writes DIR/bench_bsdf_partial.md and leaves the
 README alone, as ``--quick`` does (DIR/bench_bsdf_quick.md).
@@ -15,7 +15,9 @@ README alone, as ``--quick`` does (DIR/bench_bsdf_quick.md).
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -81,14 +83,26 @@ def bench(name, material, n, dtype):
 
         ev = jax.jit(value)
         jac = jax.jit(jax.jacfwd(lambda u, a, b: value(u, a, b).ravel()))
-        c_ev, t_ev = _time(ev, u0, wo, wi)
-        c_j, t_j = _time(jac, u0, wo, wi, repeat=3)
+        c_ev, t_ev = _time(ev, u0, wo, wi, repeat=10)
+        c_j, t_j = _time(jac, u0, wo, wi, repeat=5)
     return dict(structure=name, dtype=dtype, params=part.size, eval_rate=n / t_ev, jac_rate=n / t_j,
                 compile_eval=c_ev, compile_jac=c_j)
 
 
+def _bench_in_subprocess(name, n, dtype):
+    """bench() in a fresh Python process: the structures measured earlier in one process slowed the later
+    ones (the full opaque model's Jacobian: 0.44 M samples/s as the 7th structure of a process, 0.59 in a
+    process of its own, float32, same machine state)."""
+    out = subprocess.run([sys.executable, __file__, "--child", name, "--n", str(n), "--dtype", dtype],
+                         capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError(f"bench_bsdf child for {name} / {dtype} failed:\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--child", choices=list(MATERIALS), help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, default=100_000)
     ap.add_argument("--quick", action="store_true", help="10^4 samples, float32 only, three structures")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
@@ -97,6 +111,9 @@ def main(argv=None):
     ap.add_argument("--dtype", action="append", choices=["float32", "float64"],
                     help="only this dtype (repeatable); implies no README update")
     args = ap.parse_args(argv)
+    if args.child:  # one measurement, printed as JSON for the parent
+        print(json.dumps(bench(args.child, MATERIALS[args.child], args.n, (args.dtype or ["float32"])[0])))
+        return 0
     n = 10_000 if args.quick else args.n
     names = ["diffuse-only", "plastic", "metal"] if args.quick else list(MATERIALS)
     dtypes = ["float32"] if args.quick else ["float32", "float64"]
@@ -108,7 +125,7 @@ def main(argv=None):
     rows = []
     for dtype in dtypes:
         for name in names:
-            r = bench(name, MATERIALS[name], n, dtype)
+            r = _bench_in_subprocess(name, n, dtype)
             rows.append(r)
             print(f"{name:14s} {dtype}  P={r['params']:2d}  eval {r['eval_rate'] / 1e6:7.2f} M/s  "
                   f"jacobian {r['jac_rate'] / 1e6:6.3f} M/s  compile {r['compile_eval']:.1f} s / "
