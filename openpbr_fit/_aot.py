@@ -182,11 +182,28 @@ class CachedJit:
         self._jit = eqx.filter_jit(fn)
         self._name = f"{fn.__module__}.{fn.__qualname__}"
         self._memory: Dict[str, _Entry] = {}
+        self._keys: Dict[tuple, Optional[str]] = {}
         self._lock = threading.Lock()
         functools.update_wrapper(self, fn)
 
     def _key(self, treedef, static, leaves) -> Optional[str]:
+        """The entry's key (see the module docstring), remembered per call signature: forming the text
+        (every leaf's dtype name, the static values' repr) and hashing it took about half a millisecond a
+        call, a tenth of a warm fit's time in its hundreds of calls."""
         static_leaves, static_def = jax.tree_util.tree_flatten(static)
+        try:  # the signature: the types are part of it, so that 1, 1.0 and True stay apart
+            signature = (treedef, static_def, tuple((type(v), v) for v in static_leaves),
+                         tuple((x.shape, x.dtype, getattr(x, "weak_type", False)) for x in leaves),
+                         bool(jax.config.jax_enable_x64))
+            hash(signature)
+        except TypeError:  # an unhashable static value: the key is formed every time
+            return self._key_text(treedef, static_def, static_leaves, leaves)
+        key = self._keys.get(signature, False)
+        if key is False:
+            key = self._keys[signature] = self._key_text(treedef, static_def, static_leaves, leaves)
+        return key
+
+    def _key_text(self, treedef, static_def, static_leaves, leaves) -> Optional[str]:
         text = "\n".join([
             self._name, fingerprint(), str(treedef), str(static_def), repr(static_leaves),
             ",".join(_aval_text(x) for x in leaves), f"x64={jax.config.jax_enable_x64}",
