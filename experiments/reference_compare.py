@@ -40,7 +40,9 @@ FLOOR = 1e-3
 #: Differences by design: where we follow the specification and Adobe's library does not.
 DESIGN_NOTES = [
     "**Coat roughening** of the base lobes uses the spec's factor 2 (r'^4 = r^4 + 2 r_c^4); Adobe scales the "
-    "coat term by (1 - 1/eta_c) and first roughens the coat by the fuzz.",
+    "coat term by (1 - 1/eta_c) and first roughens the coat by the fuzz. The two differ most under a nearly "
+    "index-matched rough coat, which the spec lets roughen the base fully: the two worst random materials have "
+    "coat_ior 1.005 and 1.091 (rand_pub_009's median error is 124 %, and 7 % with the roughening left out).",
     "**Coat darkening** follows the spec: K_s = F(mu_o, eta_c) (directional), K = lerp(K_s, K_r, r_b) with "
     "r_d = lerp(1, r, xi F_s); Adobe uses average Fresnel factors for K_s and for the base specularity.",
     "**Partial coat**: the spec lerps the IOR *ratio* lerp(n_b, eta_bc, C) and the base attenuation "
