@@ -215,14 +215,39 @@ def _mx_name(name: str) -> str:
     return mx.createValidName(name or "material")
 
 
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux tells it (``/proc/self/status``)."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)  # elsewhere: read by setting it, and put back at once
+    os.umask(mask)
+    return mask
+
+
+def new_file_mode(path: Path, *, directory: bool = False) -> int:
+    """The permissions an output at ``path`` gets: those of the file it replaces, else what ``open`` would
+    give under the umask (a temporary from ``tempfile`` is private, 0600 / 0700, which a rename keeps)."""
+    try:
+        return os.stat(path).st_mode & 0o7777
+    except OSError:
+        return (0o777 if directory else 0o666) & ~_umask()
+
+
 def write_atomic(path: Path, text: str, *, overwrite: bool = False) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and a rename."""
+    """Write ``text`` to ``path`` via a temporary file in the same folder and a rename (the file gets the
+    permissions of the one it replaces, or the umask's)."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, new_file_mode(path))
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
             f.flush()

@@ -31,7 +31,7 @@ import numpy as np
 from . import _colour
 from ._bsdf import evaluate_bsdf, evaluate_emission, structure_of
 from ._capture import CaptureDescription, compute_geometry, light_at, read_capture_description, rgb_to_acescg_matrix
-from ._material import Material
+from ._material import Material, new_file_mode
 
 FORMATS = ("exr", "png")
 
@@ -170,6 +170,7 @@ def write_capture(out, material, description, *, noise: float = 0.0, seed: int =
             light[key] = [float(v) for v in convert @ np.asarray(light[key], dtype=float)]
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(tmp, new_file_mode(out, directory=True))  # not mkdtemp's private 0700 once renamed
     try:
         hit = rendered["hit"]
         for k, (entry, img) in enumerate(zip(doc["images"], rendered["images"])):

@@ -212,3 +212,24 @@ def test_stored_colour_matrix_is_colour_sciences():
             "print('colour' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
+
+
+def test_outputs_get_the_umask_or_the_replaced_files_permissions(tmp_path):
+    """An atomic write goes through a private temporary (0600); the output itself gets what ``open`` would
+    give under the umask, or keeps the mode of the file it replaces."""
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        fresh = tmp_path / "fresh.json"
+        Material().save(fresh)
+        assert stat.S_IMODE(os.stat(fresh).st_mode) == 0o644
+        kept = tmp_path / "kept.json"
+        kept.write_text("x")
+        os.chmod(kept, 0o640)
+        Material().save(kept, overwrite=True)
+        assert stat.S_IMODE(os.stat(kept).st_mode) == 0o640
+        assert Material.load(kept).parameters["base_weight"] == Material().parameters["base_weight"]
+    finally:
+        os.umask(old)

@@ -42,6 +42,20 @@ def test_exr_round_trip_reproduces_the_model(tmp_path, scene):
     assert opf.Material.load(out / "ground_truth.json") == opf.Material(MATERIAL)
 
 
+def test_written_capture_folder_gets_the_umask(tmp_path, scene):
+    """The capture folder is built in a private temporary directory (0700) and renamed: it then gets what
+    ``mkdir`` would give under the umask."""
+    import os
+    import stat
+
+    old = os.umask(0o022)
+    try:
+        out = opf.write_capture(tmp_path / "shared", opf.Material(MATERIAL), scene)
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(out).st_mode) == 0o755
+
+
 def test_srgb_png_round_trip_within_quantisation(tmp_path, scene):
     out = opf.write_capture(tmp_path / "png", opf.Material(MATERIAL), scene, fmt="png")
     doc = json.loads((out / "capture.json").read_text())
