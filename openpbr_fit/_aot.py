@@ -38,6 +38,7 @@ from typing import Any, Callable, Dict, Optional
 
 import equinox as eqx
 import jax
+import numpy as np
 
 _FOLDER: Optional[Path] = None
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
@@ -157,8 +158,6 @@ def device_array(x, dtype=None):
     An eager ``jnp.asarray`` / ``jnp.zeros`` compiles a small XLA computation (``stage``,
     ``convert_element_type``, ``broadcast_in_dim``) for every new shape in every process, and those are
     too quick for JAX's persistent cache to keep: a warm fit compiled about fifteen of them."""
-    import numpy as np
-
     return jax.device_put(np.asarray(x, dtype=dtype))
 
 

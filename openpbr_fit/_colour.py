@@ -13,8 +13,6 @@ again and rewrites the file; the tests compare the stored matrix with colour-sci
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import warnings
 from functools import lru_cache
 from pathlib import Path
@@ -73,16 +71,12 @@ def matrix_to_acescg(name: str) -> np.ndarray:
 
 def write_matrices(path: Path = MATRICES_FILE) -> Path:
     """Compute the stored matrices with colour-science and write them (atomically) to ``path``."""
-    colour = _colour()
-    data = {"format": 1, "source": f"colour-science {colour.__version__}: matrix_RGB_to_RGB(sRGB, ACEScg, "
+    from ._material import write_atomic  # (that module imports this one)
+
+    data = {"format": 1, "source": f"colour-science {_colour().__version__}: matrix_RGB_to_RGB(sRGB, ACEScg, "
                                    "chromatic_adaptation_transform='Bradford')",
             "rec709_to_acescg": compute_rec709_to_acescg().tolist()}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=1)
-        f.write("\n")
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(data, indent=1) + "\n", overwrite=True)
     return path
 
 

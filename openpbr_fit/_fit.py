@@ -211,7 +211,7 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
     (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None).
     With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ and Jᵀr at u0 (its first step), which
- the fit's refine uses to sum the normal equations of any number of samples over chunks of one
+    the fit's refine uses to sum the normal equations of any number of samples over chunks of one
     shape (the same executable as the search's)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype))
@@ -889,9 +889,16 @@ def fit(
         # the functions the results below need for the chosen structure (its prediction, unpacking and
         # dx/du) are built in a thread beside the refine, whose time is spent in XLA with the GIL released
         f_chosen = fitted[key]
-        ready = _in_thread(lambda: (_prediction(chunks.problems(f_chosen["part"], f_chosen["structure"])[0],
-                                                _as_dtype_values(values_of(key), jdt)),
-                                    _dx_du(f_chosen["part"], f_chosen["u"])), dtype == "float64")
+
+        def build_results_functions():
+            with jax.enable_x64(dtype == "float64"):  # thread-local, as in run_candidate
+                _prediction(chunks.problems(f_chosen["part"], f_chosen["structure"])[0],
+                            _as_dtype_values(values_of(key), jdt))
+                _dx_du(f_chosen["part"], f_chosen["u"])
+
+        builder = ThreadPoolExecutor(max_workers=1)
+        ready = builder.submit(build_results_functions)
+        builder.shutdown(wait=False)
         # refine the chosen structure on every sample, from the search's values -- unless the subset
         # fit is already at the dtype's rounding level (more samples cannot change what it found)
         refined = coarse and 2.0 * best.cost / m_search > (16.0 * float(jnp.finfo(jdt).eps)) ** 2
@@ -901,6 +908,7 @@ def fit(
                 at_u = normal_of(key)(fitted[key]["u"])
                 cost_all = at_u[0]
             else:
+                ready.result()  # the prediction is being built beside: not a second build of it here
                 r_full = (chunks.predict(fitted[key]["part"], fitted[key]["structure"],
                                          _as_dtype_values(values_of(key), jdt)) - obs) * weights_all
                 cost_all = 0.5 * float(np.sum(r_full ** 2))
@@ -1116,11 +1124,8 @@ class _Round:
         while True:
             if self.reached_before(j):
                 raise _aot.Cancelled()
-            with self._lock:
-                cold = self._cold
-            if cold or not self.solving_before(j):
-                with self._lock:
-                    self._cold = True
+            if self._cold or not self.solving_before(j):
+                self._cold = True  # (a plain flag: only ever set, read without the lock)
                 return
             time.sleep(poll)
 
@@ -1177,24 +1182,6 @@ def _gather_round(futures, rnd: _Round, poll: float = 0.05) -> list:
     for fut in futures[len(keep):]:
         fut.cancel()
     return [fut.result() for fut in keep if not fut.cancelled()]
-
-
-def _in_thread(fn: Callable[[], Any], x64: bool):
-    """Run ``fn`` in a daemon thread (with the caller's 64-bit setting, which is thread-local); returns a
-    future whose ``result()`` waits for it and re-raises what it raised."""
-    from concurrent.futures import Future
-
-    done: Future = Future()
-
-    def body():
-        try:
-            with jax.enable_x64(x64):
-                done.set_result(fn())
-        except BaseException as exc:  # noqa: BLE001 - handed to the waiting thread
-            done.set_exception(exc)
-
-    threading.Thread(target=body, name="openpbr-fit-results", daemon=True).start()
-    return done
 
 
 def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: np.ndarray) -> bool:
