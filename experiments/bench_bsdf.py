@@ -81,8 +81,9 @@ def bench(name, material, n, dtype):
         def value(u, wo, wi):
             return opf.evaluate_bsdf(part.unpack(u), wo, wi, s)
 
-        ev = jax.jit(value)
-        jac = jax.jit(jax.jacfwd(lambda u, a, b: value(u, a, b).ravel()))
+        # compiled with the fitter's XLA options (openpbr_fit.compiler_options(): see _aot.COMPILER_OPTIONS)
+        ev = jax.jit(value, compiler_options=opf.compiler_options())
+        jac = jax.jit(jax.jacfwd(lambda u, a, b: value(u, a, b).ravel()), compiler_options=opf.compiler_options())
         c_ev, t_ev = _time(ev, u0, wo, wi, repeat=10)
         c_j, t_j = _time(jac, u0, wo, wi, repeat=5)
     return dict(structure=name, dtype=dtype, params=part.size, eval_rate=n / t_ev, jac_rate=n / t_j,

@@ -9,9 +9,11 @@ Public API (everything else lives in private ``_`` modules):
 * :func:`evaluate_bsdf`, :func:`evaluate_emission`, :class:`Structure`, :func:`structure_of` — the BSDF.
 * :func:`load_capture`, :func:`load_merl`, :func:`load_table`, :func:`load_samples`, :class:`Samples` — data.
 * :func:`render_capture`, :func:`write_capture` — synthetic captures from a material.
-* :func:`fit`, :class:`FitResult` — the fitter.
+* :func:`fit`, :class:`FitResult` — the fitter; :func:`compiler_options` — the XLA options it compiles with
+  (pass them to ``jax.jit(..., compiler_options=...)`` to compile the BSDF as the fitter does).
 """
 
+from ._aot import compiler_options
 from ._bsdf import Structure, evaluate_bsdf, evaluate_emission, structure_of
 from ._capture import (
     CaptureError,
@@ -46,5 +48,5 @@ __all__ = [
     "Samples", "CaptureError", "CaptureWarning", "load_capture", "load_merl", "load_table", "load_samples",
     "read_capture_description", "write_merl", "write_table",
     "render_capture", "write_capture",
-    "fit", "FitResult", "SOLVERS", "NormalLevenbergMarquardt", "enable_compilation_cache",
+    "fit", "FitResult", "compiler_options", "SOLVERS", "NormalLevenbergMarquardt", "enable_compilation_cache",
 ]

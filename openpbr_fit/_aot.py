@@ -11,7 +11,8 @@ executable it compiles there (``jax.experimental.serialize_executable``), keyed 
   jaxlib, equinox, lineax, optimistix and numpy,
 * the platform, the device kind and the CPU's feature flags,
 * the call's static arguments and pytree structure (their ``repr``) and every array argument's shape,
-  dtype and weak type, and whether 64-bit mode is on.
+  dtype and weak type, and whether 64-bit mode is on,
+* the XLA compile options in use (:data:`COMPILER_OPTIONS`).
 
 A later process with the same key loads the executable (milliseconds) instead of rebuilding it.  A key
 that cannot be formed faithfully (a static argument whose ``repr`` shows a memory address), an entry
@@ -46,6 +47,15 @@ _LOAD_LOCK = threading.Lock()
 _SPANS: list = []
 """(start, end, 'build'|'load') of every build and load, perf_counter seconds (see :func:`spans`)."""
 FORMAT = 3
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+"""XLA options of every function compiled here.  XLA's CPU backend compiles each fused loop by default
+through an MLIR pipeline of its own ("fusion emitters"), which sets up a pattern set and context per
+fusion: the fit's solves have 300-400 fusions each.  Its older elemental emitter compiles them in about
+2/3 of the time (the coated capture's dielectric+anisotropic+coat solve: 8.5 -> 5.2 s of compile, and
+experiments/bench_bsdf.py's Jacobians compile 30-40 % faster), and the code it emits ran as fast or
+faster in those measurements.  The option concerns the CPU backend only; a jaxlib that does not know it
+is detected on the first compile, and the options are then left out (:func:`compiler_options`)."""
+_OPTIONS_KNOWN = [True]
 """Bumped when the layout of an entry changes."""
 MAX_BYTES = 1 << 30
 """The store keeps at most this many bytes of entries: after a write, the least recently used ones
@@ -161,6 +171,20 @@ def device_array(x, dtype=None):
     return jax.device_put(np.asarray(x, dtype=dtype))
 
 
+def compiler_options() -> Optional[Dict[str, Any]]:
+    """:data:`COMPILER_OPTIONS`, or None once this jaxlib has been found not to know one of them."""
+    return dict(COMPILER_OPTIONS) if _OPTIONS_KNOWN[0] and COMPILER_OPTIONS else None
+
+
+def _unknown_option(error: Exception) -> bool:
+    """Whether ``error`` is XLA's refusal of a compile option it does not know; the options are then
+    dropped for the rest of the process."""
+    if "No such compile option" in str(error):
+        _OPTIONS_KNOWN[0] = False
+        return True
+    return False
+
+
 def _aval_text(x) -> str:
     return f"{x.dtype}{tuple(x.shape)}{'w' if getattr(x, 'weak_type', False) else ''}"
 
@@ -178,12 +202,22 @@ class CachedJit:
 
     def __init__(self, fn: Callable):
         self._fn = fn
-        self._jit = eqx.filter_jit(fn)
+        self._jit = eqx.filter_jit(fn, compiler_options=compiler_options())
         self._name = f"{fn.__module__}.{fn.__qualname__}"
         self._memory: Dict[str, _Entry] = {}
         self._keys: Dict[tuple, Optional[str]] = {}
         self._lock = threading.Lock()
         functools.update_wrapper(self, fn)
+
+    def _jitted(self, *args, **kwargs):
+        """The call through ``equinox.filter_jit`` (no store, or no faithful key)."""
+        try:
+            return self._jit(*args, **kwargs)
+        except Exception as error:  # noqa: BLE001
+            if not _unknown_option(error):
+                raise
+            self._jit = eqx.filter_jit(self._fn)
+            return self._jit(*args, **kwargs)
 
     def _key(self, treedef, static, leaves) -> Optional[str]:
         """The entry's key (see the module docstring), remembered per call signature: forming the text
@@ -206,7 +240,7 @@ class CachedJit:
         text = "\n".join([
             self._name, fingerprint(), str(treedef), str(static_def), repr(static_leaves),
             ",".join(_aval_text(x) for x in leaves), f"x64={jax.config.jax_enable_x64}",
-            jax.default_backend(), jax.devices()[0].device_kind,
+            jax.default_backend(), jax.devices()[0].device_kind, repr(sorted((compiler_options() or {}).items())),
         ])
         if _ADDRESS.search(text):
             return None  # an object without a faithful repr: not keyed across processes
@@ -242,7 +276,12 @@ class CachedJit:
             _check_cancelled()
             lowered = traced.lower()
             _check_cancelled()
-            compiled = lowered.compile()
+            try:
+                compiled = lowered.compile(compiler_options=compiler_options())
+            except Exception as error:  # noqa: BLE001 - XLA raises a runtime error for an unknown option
+                if not _unknown_option(error):
+                    raise
+                compiled = lowered.compile()
         finally:
             _BUILDING.discard(me)
             _SPANS.append((t0, time.perf_counter(), "build"))
@@ -296,12 +335,12 @@ class CachedJit:
         _check_cancelled()
         store = _FOLDER
         if store is None:
-            return self._jit(*args, **kwargs)
+            return self._jitted(*args, **kwargs)
         dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
         key = self._key(treedef, static, leaves)
         if key is None:
-            return self._jit(*args, **kwargs)
+            return self._jitted(*args, **kwargs)
         with self._lock:
             entry = self._memory.get(key)
         if entry is None:
@@ -367,5 +406,5 @@ def cached_jit(fn: Callable) -> CachedJit:
     return CachedJit(fn)
 
 
-__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "device_array", "is_building", "enable", "disable",
+__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "device_array", "is_building", "enable", "disable",
            "folder", "fingerprint", "spans"]

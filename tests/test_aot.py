@@ -234,3 +234,39 @@ def test_before_build_gate_runs_before_builds_only(store):
         f(x, 3.0)  # a hit in memory: no build, no gate
         _aot.CachedJit(_traced_flag)(x, 3.0)  # loaded from disk: no build either
     assert gate == [False]
+
+
+def test_compiler_options_are_part_of_the_key(store, monkeypatch):
+    a = np.eye(3, dtype=np.float32)
+    b = np.ones(3, dtype=np.float32)
+    TRACES.clear()
+    _aot.CachedJit(_solve)(a, b, 1.0)
+    monkeypatch.setattr(_aot, "COMPILER_OPTIONS", {})  # other options: a build of its own, not the entry above
+    out = _aot.CachedJit(_solve)(a, b, 1.0)
+    assert len(TRACES) == 2
+    assert len(list(store.glob("*.exe"))) == 2
+    np.testing.assert_allclose(np.asarray(out["x"]), _expected(a, b, 1.0), rtol=1e-5)
+
+
+@pytest.mark.parametrize("with_store", [True, False])
+def test_an_option_this_jaxlib_does_not_know_is_dropped(tmp_path, monkeypatch, with_store):
+    monkeypatch.setattr(_aot, "COMPILER_OPTIONS", {"xla_no_such_option_in_any_jaxlib": True})
+    monkeypatch.setattr(_aot, "_OPTIONS_KNOWN", [True])
+    folder = _aot.folder()
+    if with_store:
+        _aot.enable(tmp_path / "exe")
+    else:
+        _aot.disable()
+    try:
+        assert _aot.compiler_options() == {"xla_no_such_option_in_any_jaxlib": True}
+        a = np.eye(2, dtype=np.float32) * 2.0
+        b = np.arange(2, dtype=np.float32)
+        out = _aot.CachedJit(_solve)(a, b, 5.0)
+        np.testing.assert_allclose(np.asarray(out["x"]), _expected(a, b, 5.0), rtol=1e-5)
+        assert _aot.compiler_options() is None
+        assert len(list((tmp_path / "exe").glob("*.exe"))) == (1 if with_store else 0)
+    finally:
+        if folder is None:
+            _aot.disable()
+        else:
+            _aot.enable(folder)
