@@ -109,7 +109,9 @@ SEARCH_SAMPLES = 6000
 chosen structure is then refined on all samples from the search's result (coarse to fine)."""
 REFINE_BELOW = 1e-5
 """The search's subset fit is not refined on all samples when it already reaches this relative RMSE on
-all of them (noise-free data fitted exactly: more samples cannot move it by anything that matters)."""
+all of them (noise-free data fitted exactly: more samples cannot move it by anything that matters),
+and the refine stops once it reaches it (the coated capture's refine took 60 steps, 35 of them from
+5e-6 to 4e-6)."""
 REFINE_DIAG_FLOOR = 1e-5
 """The refine's Marquardt scaling diag(JᵀJ) is floored at this fraction of its largest entry (the
 search's at ``_solvers.DIAG_FLOOR``).  At the search's optimum the directions that the data barely
@@ -815,7 +817,7 @@ def fit(
 
             u, cost, ok, steps, jtj, _, _ = solve_summed(
                 normal, f0["u"], m, steps=max_steps, rtol=tol_r, box=f0["part"].box(jdt), progress=progress,
-                diag_floor=REFINE_DIAG_FLOOR, at_y0=at_u)
+                diag_floor=REFINE_DIAG_FLOOR, at_y0=at_u, stop_cost=0.5 * m * REFINE_BELOW ** 2)
             why = "" if math.isfinite(cost) else "non-finite cost"
             out = Candidate(cand.base, cand.layers, cost, f0["part"].size, cand.bic, ok and not why, steps,
                             time.perf_counter() - t0, why)

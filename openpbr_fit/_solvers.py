@@ -263,14 +263,15 @@ def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu
 def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: Optional[float] = None, lambda_init: float = 1e-3,
                  box=None, progress: Optional[Callable[[int, float], None]] = None,
                  diag_floor: float = DIAG_FLOOR, solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt(),
-                 at_y0=None):
+                 at_y0=None, stop_cost: Optional[float] = None):
     """:class:`NormalLevenbergMarquardt`, driven from the host, for normal equations that come from
     ``normal(y) -> (½‖r‖², JᵀJ, Jᵀr)`` -- e.g. summed over chunks of samples, each chunk evaluated by
     one compiled function of a fixed shape (so that any number of samples reuses it, and only one
     chunk's Jacobian exists at a time).  The arithmetic is the solver's own (:func:`lm_proposal`,
     :func:`lm_judgement`), step for step: the first step evaluates at y0.  ``m``: residual entries;
     ``progress(step, cost)`` is called after every step; ``rtol`` None: the solver's; ``at_y0``: ``normal(y0)``
-    when the caller has it already (the first step's evaluation, at y0 itself, is then not repeated).
+    when the caller has it already (the first step's evaluation, at y0 itself, is then not repeated);
+    ``stop_cost``: the solve also stops (converged) once an accepted point's cost is at or below it.
 
     Returns (y, cost, converged, steps, JᵀJ, Jᵀr, λ); converged: stopped on the solver's own tests
     within ``steps`` steps.
@@ -297,7 +298,7 @@ def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: Optional[flo
         if bool(accept):
             y, cost, jtj, jtr = y_try, cost_try, jtj_try, jtr_try
         n += 1
-        done = bool(terminate)
+        done = bool(terminate) or (stop_cost is not None and float(cost) <= stop_cost)
         if progress is not None:
             progress(n, float(cost))
     return y, float(cost), done and bool(np.isfinite(float(cost))), n, jtj, jtr, float(lam)

@@ -92,6 +92,16 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
         assert n_a == n_h and len(calls) == n_h - 1
         np.testing.assert_array_equal(np.asarray(u_a), np.asarray(u_h))
         assert cost_a == cost_h
+        # stop_cost (the refine's REFINE_BELOW level) ends the solve, converged, at the first accepted
+        # point at or below it: the same iterates as the plain solve up to there
+        costs = []
+        solve = lambda **k: _solvers.solve_summed(normal, u0, m, steps=20, rtol=1e-9, box=box, **k)  # noqa: E731
+        *_, n_full, _, _, _ = solve(progress=lambda n, c: costs.append(c))
+        level = costs[2] * 1.0001  # reached by the third step
+        u_s, cost_s, ok_s, n_s, _, _, _ = solve(stop_cost=level)
+        assert ok_s and n_s == 3 < n_full and cost_s == costs[2] <= level
+        u_3, *_ = _solvers.solve_summed(normal, u0, m, steps=3, rtol=1e-9, box=box)
+        np.testing.assert_array_equal(np.asarray(u_s), np.asarray(u_3))
 
 
 def test_fit_refined_over_chunks_reaches_the_truth(problem_parts, monkeypatch):
