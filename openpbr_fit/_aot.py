@@ -185,6 +185,39 @@ def _unknown_option(error: Exception) -> bool:
     return False
 
 
+def jit(fn: Callable) -> Callable:
+    """``jax.jit(fn)`` compiled with :func:`compiler_options` (for functions not worth storing, e.g. a
+    render's BSDF with the material's values baked in); a jaxlib that does not know an option gets the
+    plain ``jax.jit``."""
+    fast, plain = jax.jit(fn, compiler_options=compiler_options()), jax.jit(fn)
+
+    def call(*args, **kwargs):
+        if compiler_options() is None:
+            return plain(*args, **kwargs)
+        try:
+            return fast(*args, **kwargs)
+        except Exception as error:  # noqa: BLE001
+            if not _unknown_option(error):
+                raise
+            return plain(*args, **kwargs)
+
+    return call
+
+
+def _without_persistent_cache():
+    """A context in which JAX's persistent compilation cache is neither read nor written (this thread).
+
+    A build's executable goes to the store; JAX's cache could never return it (every build's module has a
+    name of its own, see :meth:`CachedJit._build`), so hashing the module for its key and writing the
+    entry were pure cost.  (jax's own config state; where a jax version lacks it, nothing changes.)"""
+    try:
+        from jax._src import config as jax_config
+
+        return jax_config.enable_compilation_cache(False)
+    except Exception:  # noqa: BLE001
+        return contextlib.nullcontext()
+
+
 def _aval_text(x) -> str:
     return f"{x.dtype}{tuple(x.shape)}{'w' if getattr(x, 'weak_type', False) else ''}"
 
@@ -276,12 +309,13 @@ class CachedJit:
             _check_cancelled()
             lowered = traced.lower()
             _check_cancelled()
-            try:
-                compiled = lowered.compile(compiler_options=compiler_options())
-            except Exception as error:  # noqa: BLE001 - XLA raises a runtime error for an unknown option
-                if not _unknown_option(error):
-                    raise
-                compiled = lowered.compile()
+            with _without_persistent_cache():
+                try:
+                    compiled = lowered.compile(compiler_options=compiler_options())
+                except Exception as error:  # noqa: BLE001 - XLA raises a runtime error for an unknown option
+                    if not _unknown_option(error):
+                        raise
+                    compiled = lowered.compile()
         finally:
             _BUILDING.discard(me)
             _SPANS.append((t0, time.perf_counter(), "build"))
@@ -406,5 +440,5 @@ def cached_jit(fn: Callable) -> CachedJit:
     return CachedJit(fn)
 
 
-__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "device_array", "is_building", "enable", "disable",
+__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit", "device_array", "is_building", "enable", "disable",
            "folder", "fingerprint", "spans"]

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import _colour
+from . import _aot, _colour
 from ._bsdf import evaluate_bsdf, evaluate_emission, structure_of
 from ._capture import CaptureDescription, compute_geometry, light_at, read_capture_description, rgb_to_acescg_matrix
 from ._material import Material, new_file_mode
@@ -73,8 +73,8 @@ def render_capture(material, description, *, chunk: int = 65536) -> Dict[str, An
 
     with jax.enable_x64(True):
         values = {k: (jnp.asarray(v, jnp.float64) if not isinstance(v, bool) else v) for k, v in params.items()}
-        bsdf = jax.jit(lambda a, b: evaluate_bsdf(values, a, b, structure))
-        emis = jax.jit(lambda a: evaluate_emission(values, a, structure))
+        bsdf = _aot.jit(lambda a, b: evaluate_bsdf(values, a, b, structure))
+        emis = _aot.jit(lambda a: evaluate_emission(values, a, structure))
 
         def chunked(fn, *arrays):
             out = [np.asarray(fn(*(jnp.asarray(a[i:i + chunk]) for a in arrays))) for i in range(0, len(arrays[0]), chunk)]

@@ -181,6 +181,8 @@ def test_builds_never_come_from_jax_persistent_cache(tmp_path, store):
     # built once each in the first run; later runs load both (a broken entry would be rebuilt)
     assert [proc.stdout.splitlines()[1] for proc in runs] == ["traced 2", "traced 0", "traced 0"]
     assert len(list((tmp_path / "c" / "exe").glob("*.exe"))) == 2
+    # ... and JAX's persistent cache holds nothing of theirs (it could never return them: a name of their own)
+    assert not [p.name for p in (tmp_path / "c" / "jax").glob("*") if "openpbr_fit_shade" in p.name]
 
 
 def test_least_recently_used_entries_are_evicted(store, monkeypatch):
@@ -270,3 +272,14 @@ def test_an_option_this_jaxlib_does_not_know_is_dropped(tmp_path, monkeypatch, w
             _aot.disable()
         else:
             _aot.enable(folder)
+
+
+def test_jit_compiles_with_the_options_and_without_an_unknown_one(monkeypatch):
+    f = lambda x: jnp.sin(x) * 2.0 + 1.0  # noqa: E731
+    x = np.linspace(0.0, 1.0, 5, dtype=np.float32)
+    np.testing.assert_allclose(np.asarray(_aot.jit(f)(x)), np.sin(x) * 2.0 + 1.0, rtol=1e-6)
+    monkeypatch.setattr(_aot, "COMPILER_OPTIONS", {"xla_no_such_option_in_any_jaxlib": True})
+    monkeypatch.setattr(_aot, "_OPTIONS_KNOWN", [True])
+    g = _aot.jit(lambda x: jnp.cos(x) - 1.0)
+    np.testing.assert_allclose(np.asarray(g(x)), np.cos(x) - 1.0, rtol=1e-6, atol=1e-7)
+    assert _aot.compiler_options() is None
