@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import threading
 import warnings
 from pathlib import Path
 from typing import List, Optional
@@ -201,10 +203,20 @@ def main(argv: Optional[List[str]] = None) -> int:
 
 
 def run() -> None:
-    """The ``openpbr-fit`` command: :func:`main`, then exit with its status.  (A layer-round candidate that
-    is still compiling when the fit ends is waited for: its compiled solve is stored, so that the next run
-    does not compile it again beside its own refine.)"""
-    sys.exit(main())
+    """The ``openpbr-fit`` command: :func:`main`, then exit with its status.
+
+    A layer-round candidate that is still compiling when the fit ends is waited for: its compiled solve is
+    stored, so that the next run does not compile it again beside its own refine.  Then the process ends
+    without the interpreter's teardown (``os._exit``, after flushing stdout and stderr): every output is
+    written and closed by then, and tearing down JAX's client and executables took 0.24-0.33 s of a warm
+    fit's ~2 s (measured from main's return to the process's exit)."""
+    status = main()
+    for thread in threading.enumerate():  # what the interpreter's shutdown would wait for (non-daemon threads)
+        if thread is not threading.main_thread() and not thread.daemon:
+            thread.join()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(int(status or 0))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -830,62 +830,64 @@ def fit(
                          for a in ANISOTROPY_STARTS] if multistart else [{}])
         emitting = bool(np.any(est["_emission_estimate"] > 0))  # unlit pixels that are not black
         pool = ThreadPoolExecutor(max_workers=max(2, min(4, os.cpu_count() or 2)))
-        # in a layer round the first candidate (in queue order) that reaches the floor ends the later ones'
-        # solves (see _Round; the bases always run to the end: a metal must beat the dielectric by the margin)
-        if structure == "auto":
-            # anisotropy is part of each base (an isotropic truth ends on its bound 0 and is dropped
-            # below), and so is emission when unlit pixels glow
-            base_layers = ("anisotropic",) + (("emission",) if emitting else ())
-            # candidates of one round are independent: they run in threads, so that their XLA compiles
-            # (single-threaded, most of a cold fit's time) overlap
-            bases = list(pool.map(lambda b: run_candidate(b, tuple(sorted(base_layers)), start, rough_starts,
-                                                          from_data=True), ("dielectric", "metal")))
-            # metalness 0 is the specification's default: a metal must score better by the margin, and
-            # a dielectric that already fits below the floor is kept
-            below = [2.0 * b.cost / arrays_search["observed"].size <= variance_floor for b in bases]
-            best = bases[1] if bases[1].bic < bases[0].bic - BIC_MARGIN and not below[0] else bases[0]
-            # the first layer round extends both bases (a metal under a thin film or coat can look less
-            # like a bare metal than like a dielectric); later rounds extend the best structure only
-            parents = sorted(bases, key=lambda c: c.bic)  # the better base's extensions are queued first
-            # ... and the worse base is extended only when it is not far off (a metal under a film can
-            # look like a dielectric, but a base BASE_RATIO times worse than the other is not that)
-            parents = [c for c in parents if c.cost <= BASE_RATIO * parents[0].cost or c is parents[0]]
-            while 2.0 * best.cost / arrays_search["observed"].size > variance_floor:
-                jobs = []
-                for parent in parents:
-                    warm = values_of((parent.base, tuple(sorted(parent.layers))))
-                    jobs += [(parent, layer, warm) for layer in LAYERS
-                             if layer not in parent.layers and (layer != "emission" or emitting)]
-                rnd = _Round(len(jobs))
-                futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
-                                       _layer_starts(job[1]) if multistart else [{}], round_over=rnd.seat(j))
-                           for j, job in enumerate(jobs)]
-                trials = _gather_round(futures, rnd)
-                trials = [c for c in trials if c is not None]  # None: skipped once the round was over
-                # a layer must also lower the cost by LAYER_MIN_GAIN: with noise, a warm-started layer's
-                # longer solve alone can buy the BIC's margin
-                trials = [c for c in trials if c.cost < best.cost * (1.0 - LAYER_MIN_GAIN)]
-                challenger = min(trials, key=lambda c: c.bic) if trials else None
-                if challenger is None or challenger.bic >= best.bic - BIC_MARGIN:
-                    break
-                best = challenger
-                parents = [best]
-        else:
-            parts = str(structure).split("+")
-            base, layers = parts[0], tuple(sorted(parts[1:]))
-            if base not in ("dielectric", "metal") or any(l not in LAYERS for l in layers):
-                raise ValueError(f"structure {structure!r}: expected 'dielectric' or 'metal' followed by "
-                                 f"'+layer' from {', '.join(LAYERS)}")
-            starts = rough_starts
-            for layer in layers if multistart else ():  # the layers' own known minima (not the film's grid)
-                if isinstance(LAYER_STARTS.get(layer), list):
-                    starts = [dict(a, **c) for a in starts for c in LAYER_STARTS[layer]]
-            best = run_candidate(base, layers, start, starts, from_data=True)
+        try:  # the pool is shut down on every path (its idle workers would keep the process alive)
+            # in a layer round the first candidate (in queue order) that reaches the floor ends the later ones'
+            # solves (see _Round; the bases always run to the end: a metal must beat the dielectric by the margin)
+            if structure == "auto":
+                # anisotropy is part of each base (an isotropic truth ends on its bound 0 and is dropped
+                # below), and so is emission when unlit pixels glow
+                base_layers = ("anisotropic",) + (("emission",) if emitting else ())
+                # candidates of one round are independent: they run in threads, so that their XLA compiles
+                # (single-threaded, most of a cold fit's time) overlap
+                bases = list(pool.map(lambda b: run_candidate(b, tuple(sorted(base_layers)), start, rough_starts,
+                                                              from_data=True), ("dielectric", "metal")))
+                # metalness 0 is the specification's default: a metal must score better by the margin, and
+                # a dielectric that already fits below the floor is kept
+                below = [2.0 * b.cost / arrays_search["observed"].size <= variance_floor for b in bases]
+                best = bases[1] if bases[1].bic < bases[0].bic - BIC_MARGIN and not below[0] else bases[0]
+                # the first layer round extends both bases (a metal under a thin film or coat can look less
+                # like a bare metal than like a dielectric); later rounds extend the best structure only
+                parents = sorted(bases, key=lambda c: c.bic)  # the better base's extensions are queued first
+                # ... and the worse base is extended only when it is not far off (a metal under a film can
+                # look like a dielectric, but a base BASE_RATIO times worse than the other is not that)
+                parents = [c for c in parents if c.cost <= BASE_RATIO * parents[0].cost or c is parents[0]]
+                while 2.0 * best.cost / arrays_search["observed"].size > variance_floor:
+                    jobs = []
+                    for parent in parents:
+                        warm = values_of((parent.base, tuple(sorted(parent.layers))))
+                        jobs += [(parent, layer, warm) for layer in LAYERS
+                                 if layer not in parent.layers and (layer != "emission" or emitting)]
+                    rnd = _Round(len(jobs))
+                    futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
+                                           _layer_starts(job[1]) if multistart else [{}], round_over=rnd.seat(j))
+                               for j, job in enumerate(jobs)]
+                    trials = _gather_round(futures, rnd)
+                    trials = [c for c in trials if c is not None]  # None: skipped once the round was over
+                    # a layer must also lower the cost by LAYER_MIN_GAIN: with noise, a warm-started layer's
+                    # longer solve alone can buy the BIC's margin
+                    trials = [c for c in trials if c.cost < best.cost * (1.0 - LAYER_MIN_GAIN)]
+                    challenger = min(trials, key=lambda c: c.bic) if trials else None
+                    if challenger is None or challenger.bic >= best.bic - BIC_MARGIN:
+                        break
+                    best = challenger
+                    parents = [best]
+            else:
+                parts = str(structure).split("+")
+                base, layers = parts[0], tuple(sorted(parts[1:]))
+                if base not in ("dielectric", "metal") or any(l not in LAYERS for l in layers):
+                    raise ValueError(f"structure {structure!r}: expected 'dielectric' or 'metal' followed by "
+                                     f"'+layer' from {', '.join(LAYERS)}")
+                starts = rough_starts
+                for layer in layers if multistart else ():  # the layers' own known minima (not the film's grid)
+                    if isinstance(LAYER_STARTS.get(layer), list):
+                        starts = [dict(a, **c) for a in starts for c in LAYER_STARTS[layer]]
+                best = run_candidate(base, layers, start, starts, from_data=True)
 
-        with record_lock:
-            search_over.set()
-            candidates = list(seen.values())
-        pool.shutdown(wait=False, cancel_futures=True)
+            with record_lock:
+                search_over.set()
+                candidates = list(seen.values())
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
         key = (best.base, tuple(sorted(best.layers)))
         m_search = int(arrays_search["observed"].size)
         # the functions the results below need for the chosen structure (its prediction, unpacking and

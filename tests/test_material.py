@@ -1,6 +1,7 @@
 """Material JSON (strict) and MaterialX (lenient) I/O, the convert command, atomic writes."""
 
 import json
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -233,3 +234,35 @@ def test_outputs_get_the_umask_or_the_replaced_files_permissions(tmp_path):
         assert Material.load(kept).parameters["base_weight"] == Material().parameters["base_weight"]
     finally:
         os.umask(old)
+
+
+def test_command_exits_with_the_status_after_its_output_and_threads(tmp_path):
+    """``openpbr-fit`` ends with os._exit (no interpreter teardown): its buffered output must still reach a
+    pipe, its exit status stay main's, and a non-daemon thread (a candidate still compiling) be waited for."""
+    import subprocess
+
+    marker = tmp_path / "thread_done"
+    code = textwrap.dedent(f"""
+        import threading, time
+        from openpbr_fit import _cli
+        original = _cli.main
+        def main(argv=None):
+            def late():
+                time.sleep(0.5)
+                open({str(marker)!r}, "w").write("done")
+            threading.Thread(target=late).start()
+            return original(argv)
+        _cli.main = main
+        _cli.run()
+    """)
+    import os
+    import sys as _sys
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout block-buffered into the pipe
+    ok = subprocess.run([_sys.executable, "-c", code, "params"], capture_output=True, text=True, env=env)
+    assert ok.returncode == 0, ok.stderr[-2000:]
+    names = list(PARAMETERS)
+    assert names[0] in ok.stdout and names[-1] in ok.stdout  # the whole table
+    assert marker.read_text() == "done"
+    bad = subprocess.run([_sys.executable, "-m", "openpbr_fit", "fit", str(tmp_path / "missing"), "-o",
+                          str(tmp_path / "m.json")], capture_output=True, text=True, env=env)
+    assert bad.returncode == 2 and "missing" in bad.stderr and not (tmp_path / "m.json").exists()
