@@ -47,16 +47,18 @@ _LOAD_LOCK = threading.Lock()
 _SPANS: list = []
 """(start, end, 'build'|'load') of every build and load, perf_counter seconds (see :func:`spans`)."""
 FORMAT = 3
+"""Bumped when the layout of an entry changes."""
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 """XLA options of every function compiled here.  XLA's CPU backend compiles each fused loop by default
 through an MLIR pipeline of its own ("fusion emitters"), which sets up a pattern set and context per
 fusion: the fit's solves have 300-400 fusions each.  Its older elemental emitter compiles them in about
-2/3 of the time (the coated capture's dielectric+anisotropic+coat solve: 8.5 -> 5.2 s of compile, and
-experiments/bench_bsdf.py's Jacobians compile 30-40 % faster), and the code it emits ran as fast or
-faster in those measurements.  The option concerns the CPU backend only; a jaxlib that does not know it
+2/3 of the time (the coated capture fitted as dielectric+anisotropic+coat: compile_time 8.5 -> 5.2 s, and
+experiments/bench_bsdf.py's Jacobians compile 30-40 % faster), and the code it emits ran about as fast:
+bench_bsdf's throughputs, in two interleaved pairs, stayed within this machine's run-to-run spread (plastic
+Jacobian 7.5 / 8.6 -> 8.7 / 10.2 M samples/s, coated 2.34 / 2.19 -> 1.92 / 2.46, full opaque evaluated
+5.4 / 4.4 -> 5.7 / 5.2).  The option concerns the CPU backend only; a jaxlib that does not know it
 is detected on the first compile, and the options are then left out (:func:`compiler_options`)."""
 _OPTIONS_KNOWN = [True]
-"""Bumped when the layout of an entry changes."""
 MAX_BYTES = 1 << 30
 """The store keeps at most this many bytes of entries: after a write, the least recently used ones
 (by modification time, refreshed on every load) are removed down to 3/4 of it (entries of an older
