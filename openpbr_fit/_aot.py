@@ -59,6 +59,7 @@ Jacobian 7.5 / 8.6 -> 8.7 / 10.2 M samples/s, coated 2.34 / 2.19 -> 1.92 / 2.46,
 5.4 / 4.4 -> 5.7 / 5.2).  The option concerns the CPU backend only; a jaxlib that does not know it
 is detected on the first compile, and the options are then left out (:func:`compiler_options`)."""
 _OPTIONS_KNOWN = [True]
+"""[False] once this process's jaxlib has refused one of the options (see :func:`compiler_options`)."""
 MAX_BYTES = 1 << 30
 """The store keeps at most this many bytes of entries: after a write, the least recently used ones
 (by modification time, refreshed on every load) are removed down to 3/4 of it (entries of an older
@@ -173,6 +174,12 @@ def device_array(x, dtype=None):
     return jax.device_put(np.asarray(x, dtype=dtype))
 
 
+def _requested_options() -> tuple:
+    """:data:`COMPILER_OPTIONS` as a key: the options asked for, not whether this jaxlib took them (that
+    depends only on the jaxlib, which :func:`fingerprint` pins, and a warm process never finds out)."""
+    return tuple(sorted(COMPILER_OPTIONS.items()))
+
+
 def compiler_options() -> Optional[Dict[str, Any]]:
     """:data:`COMPILER_OPTIONS`, or None once this jaxlib has been found not to know one of them."""
     return dict(COMPILER_OPTIONS) if _OPTIONS_KNOWN[0] and COMPILER_OPTIONS else None
@@ -206,16 +213,20 @@ def jit(fn: Callable) -> Callable:
     return call
 
 
-def _without_persistent_cache():
-    """A context in which JAX's persistent compilation cache is neither read nor written (this thread).
+def _not_into_persistent_cache():
+    """A context in which this thread's compiles are not written to JAX's persistent compilation cache.
 
     A build's executable goes to the store; JAX's cache could never return it (every build's module has a
-    name of its own, see :meth:`CachedJit._build`), so hashing the module for its key and writing the
-    entry were pure cost.  (jax's own config state; where a jax version lacks it, nothing changes.)"""
+    name of its own, see :meth:`CachedJit._build`), so writing the entry (3.5 MB for a cold fit of the
+    coated capture) was pure cost.  It sets JAX's minimum compile time for a cache entry to infinity: JAX
+    reads that setting, thread-locally, at every write.  (Not ``enable_compilation_cache(False)``: JAX
+    decides once per process whether its cache is in use, so that would switch it off for the whole process
+    or not at all, depending on which compile came first.)  Where a jax version lacks the setting, nothing
+    changes."""
     try:
         from jax._src import config as jax_config
 
-        return jax_config.enable_compilation_cache(False)
+        return jax_config.persistent_cache_min_compile_time_secs(float("inf"))
     except Exception:  # noqa: BLE001
         return contextlib.nullcontext()
 
@@ -238,6 +249,7 @@ class CachedJit:
     def __init__(self, fn: Callable):
         self._fn = fn
         self._jit = eqx.filter_jit(fn, compiler_options=compiler_options())
+        self._jit_options = compiler_options() is not None
         self._name = f"{fn.__module__}.{fn.__qualname__}"
         self._memory: Dict[str, _Entry] = {}
         self._keys: Dict[tuple, Optional[str]] = {}
@@ -246,12 +258,14 @@ class CachedJit:
 
     def _jitted(self, *args, **kwargs):
         """The call through ``equinox.filter_jit`` (no store, or no faithful key)."""
+        if compiler_options() is None and self._jit_options:
+            self._jit, self._jit_options = eqx.filter_jit(self._fn), False
         try:
             return self._jit(*args, **kwargs)
         except Exception as error:  # noqa: BLE001
             if not _unknown_option(error):
                 raise
-            self._jit = eqx.filter_jit(self._fn)
+            self._jit, self._jit_options = eqx.filter_jit(self._fn), False
             return self._jit(*args, **kwargs)
 
     def _key(self, treedef, static, leaves) -> Optional[str]:
@@ -262,7 +276,7 @@ class CachedJit:
         try:  # the signature: the types are part of it, so that 1, 1.0 and True stay apart
             signature = (treedef, static_def, tuple((type(v), v) for v in static_leaves),
                          tuple((x.shape, x.dtype, getattr(x, "weak_type", False)) for x in leaves),
-                         bool(jax.config.jax_enable_x64))
+                         bool(jax.config.jax_enable_x64), _requested_options())
             hash(signature)
         except TypeError:  # an unhashable static value: the key is formed every time
             return self._key_text(treedef, static_def, static_leaves, leaves)
@@ -275,7 +289,7 @@ class CachedJit:
         text = "\n".join([
             self._name, fingerprint(), str(treedef), str(static_def), repr(static_leaves),
             ",".join(_aval_text(x) for x in leaves), f"x64={jax.config.jax_enable_x64}",
-            jax.default_backend(), jax.devices()[0].device_kind, repr(sorted((compiler_options() or {}).items())),
+            jax.default_backend(), jax.devices()[0].device_kind, repr(_requested_options()),
         ])
         if _ADDRESS.search(text):
             return None  # an object without a faithful repr: not keyed across processes
@@ -311,7 +325,7 @@ class CachedJit:
             _check_cancelled()
             lowered = traced.lower()
             _check_cancelled()
-            with _without_persistent_cache():
+            with _not_into_persistent_cache():
                 try:
                     compiled = lowered.compile(compiler_options=compiler_options())
                 except Exception as error:  # noqa: BLE001 - XLA raises a runtime error for an unknown option
@@ -442,5 +456,5 @@ def cached_jit(fn: Callable) -> CachedJit:
     return CachedJit(fn)
 
 
-__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit", "device_array", "is_building", "enable", "disable",
-           "folder", "fingerprint", "spans"]
+__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit",
+           "device_array", "is_building", "enable", "disable", "folder", "fingerprint", "spans"]

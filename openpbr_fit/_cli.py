@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 import threading
+import time
 import warnings
 from pathlib import Path
 from typing import List, Optional
@@ -202,6 +203,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
 
 
+JOIN_SECONDS = 60.0
+""":func:`run` waits this long in all for the threads still running after main (a candidate's XLA compile
+takes seconds); a thread still alive then gets the interpreter's ordinary exit, which also wakes idle
+thread-pool workers."""
+
+
 def run() -> None:
     """The ``openpbr-fit`` command: :func:`main`, then exit with its status.
 
@@ -211,9 +218,12 @@ def run() -> None:
     written and closed by then, and tearing down JAX's client and executables took 0.24-0.33 s of a warm
     fit's ~2 s (measured from main's return to the process's exit)."""
     status = main()
+    deadline = time.monotonic() + JOIN_SECONDS
     for thread in threading.enumerate():  # what the interpreter's shutdown would wait for (non-daemon threads)
         if thread is not threading.main_thread() and not thread.daemon:
-            thread.join()
+            thread.join(max(0.0, deadline - time.monotonic()))
+    if any(t.is_alive() and not t.daemon for t in threading.enumerate() if t is not threading.main_thread()):
+        sys.exit(status)  # a thread that did not end in time (e.g. an idle pool's worker): the ordinary exit
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(int(status or 0))

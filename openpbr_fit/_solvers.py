@@ -273,8 +273,8 @@ def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: Optional[flo
     when the caller has it already (the first step's evaluation, at y0 itself, is then not repeated);
     ``stop_cost``: the solve also stops (converged) once an accepted point's cost is at or below it.
 
-    Returns (y, cost, converged, steps, JᵀJ, Jᵀr, λ); converged: stopped on the solver's own tests
-    within ``steps`` steps.
+    Returns (y, cost, converged, steps, JᵀJ, Jᵀr, λ); converged: stopped on the solver's own tests, or at
+    ``stop_cost``, within ``steps`` steps.
     """
     dtype = y0.dtype
     y = y0

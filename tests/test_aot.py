@@ -168,7 +168,12 @@ def test_builds_never_come_from_jax_persistent_cache(tmp_path, store):
 
         f = _aot.cached_jit(shade)
         x = np.linspace(0.0, 1.0, 257, dtype=np.float32)
+        def plain(y, k):  # not stored by _aot: JAX's cache keeps it
+            return jnp.tanh(y * k).sum()
+
+        jax.jit(plain, static_argnums=1)(x, 2.0)  # one compile before the builds and one after them
         print(float(f(x, "a").sum()), float(f(x, "b").sum()))
+        jax.jit(plain, static_argnums=1)(x, 3.0)
         print("traced", len(traced))
     """))
     env = dict(os.environ, JAX_PLATFORMS="cpu")
@@ -181,8 +186,11 @@ def test_builds_never_come_from_jax_persistent_cache(tmp_path, store):
     # built once each in the first run; later runs load both (a broken entry would be rebuilt)
     assert [proc.stdout.splitlines()[1] for proc in runs] == ["traced 2", "traced 0", "traced 0"]
     assert len(list((tmp_path / "c" / "exe").glob("*.exe"))) == 2
-    # ... and JAX's persistent cache holds nothing of theirs (it could never return them: a name of their own)
-    assert not [p.name for p in (tmp_path / "c" / "jax").glob("*") if "openpbr_fit_shade" in p.name]
+    # ... and JAX's persistent cache holds nothing of theirs (it could never return them: a name of their own),
+    # but still what is compiled outside the store, before and after the builds
+    names = [p.name for p in (tmp_path / "c" / "jax").glob("*")]
+    assert not [n for n in names if "openpbr_fit_shade" in n]
+    assert len([n for n in names if n.startswith("jit_plain")]) == 2, names
 
 
 def test_least_recently_used_entries_are_evicted(store, monkeypatch):

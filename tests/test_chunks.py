@@ -97,7 +97,8 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
         costs = []
         solve = lambda **k: _solvers.solve_summed(normal, u0, m, steps=20, rtol=1e-9, box=box, **k)  # noqa: E731
         *_, n_full, _, _, _ = solve(progress=lambda n, c: costs.append(c))
-        level = costs[2] * 1.0001  # reached by the third step
+        level = costs[2] * 1.0001  # reached by the third step, not before
+        assert costs[1] > level
         u_s, cost_s, ok_s, n_s, _, _, _ = solve(stop_cost=level)
         assert ok_s and n_s == 3 < n_full and cost_s == costs[2] <= level
         u_3, *_ = _solvers.solve_summed(normal, u0, m, steps=3, rtol=1e-9, box=box)

@@ -1,6 +1,9 @@
 """Material JSON (strict) and MaterialX (lenient) I/O, the convert command, atomic writes."""
 
 import json
+import os
+import subprocess
+import sys
 import textwrap
 import warnings
 from pathlib import Path
@@ -202,8 +205,6 @@ def test_convert_command_both_ways(tmp_path, capsys):
 def test_stored_colour_matrix_is_colour_sciences():
     """data/colour_matrices.json (read at run time) holds what colour-science computes, and the runtime path
     does not import colour-science."""
-    import subprocess
-    import sys
 
     from openpbr_fit import _colour
 
@@ -239,8 +240,6 @@ def test_outputs_get_the_umask_or_the_replaced_files_permissions(tmp_path):
 def test_command_exits_with_the_status_after_its_output_and_threads(tmp_path):
     """``openpbr-fit`` ends with os._exit (no interpreter teardown): its buffered output must still reach a
     pipe, its exit status stay main's, and a non-daemon thread (a candidate still compiling) be waited for."""
-    import subprocess
-
     marker = tmp_path / "thread_done"
     code = textwrap.dedent(f"""
         import threading, time
@@ -255,14 +254,13 @@ def test_command_exits_with_the_status_after_its_output_and_threads(tmp_path):
         _cli.main = main
         _cli.run()
     """)
-    import os
-    import sys as _sys
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout block-buffered into the pipe
-    ok = subprocess.run([_sys.executable, "-c", code, "params"], capture_output=True, text=True, env=env)
+    # stdout block-buffered into the pipe; the cache in tmp_path
+    env = dict({k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}, XDG_CACHE_HOME=str(tmp_path))
+    ok = subprocess.run([sys.executable, "-c", code, "params"], capture_output=True, text=True, env=env, timeout=300)
     assert ok.returncode == 0, ok.stderr[-2000:]
     names = list(PARAMETERS)
     assert names[0] in ok.stdout and names[-1] in ok.stdout  # the whole table
     assert marker.read_text() == "done"
-    bad = subprocess.run([_sys.executable, "-m", "openpbr_fit", "fit", str(tmp_path / "missing"), "-o",
-                          str(tmp_path / "m.json")], capture_output=True, text=True, env=env)
+    bad = subprocess.run([sys.executable, "-m", "openpbr_fit", "fit", str(tmp_path / "missing"), "-o",
+                          str(tmp_path / "m.json"), "--no-cache"], capture_output=True, text=True, env=env, timeout=300)
     assert bad.returncode == 2 and "missing" in bad.stderr and not (tmp_path / "m.json").exists()
