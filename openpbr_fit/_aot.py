@@ -185,13 +185,18 @@ def compiler_options() -> Optional[Dict[str, Any]]:
     return dict(COMPILER_OPTIONS) if _OPTIONS_KNOWN[0] and COMPILER_OPTIONS else None
 
 
-def _unknown_option(error: Exception) -> bool:
-    """Whether ``error`` is XLA's refusal of a compile option it does not know; the options are then
-    dropped for the rest of the process."""
-    if "No such compile option" in str(error):
-        _OPTIONS_KNOWN[0] = False
-        return True
-    return False
+def _with_options(with_options: Callable[[], Any], without: Callable[[], Any]) -> Any:
+    """``with_options()`` (a compile or a first call that compiles with :func:`compiler_options`), or
+    ``without()`` once this jaxlib has refused one of the options: XLA's "No such compile option" error
+    drops them for the rest of the process."""
+    if compiler_options() is not None:
+        try:
+            return with_options()
+        except Exception as error:  # noqa: BLE001 - XLA raises a runtime error for an unknown option
+            if "No such compile option" not in str(error):
+                raise
+            _OPTIONS_KNOWN[0] = False
+    return without()
 
 
 def jit(fn: Callable) -> Callable:
@@ -199,18 +204,7 @@ def jit(fn: Callable) -> Callable:
     render's BSDF with the material's values baked in); a jaxlib that does not know an option gets the
     plain ``jax.jit``."""
     fast, plain = jax.jit(fn, compiler_options=compiler_options()), jax.jit(fn)
-
-    def call(*args, **kwargs):
-        if compiler_options() is None:
-            return plain(*args, **kwargs)
-        try:
-            return fast(*args, **kwargs)
-        except Exception as error:  # noqa: BLE001
-            if not _unknown_option(error):
-                raise
-            return plain(*args, **kwargs)
-
-    return call
+    return lambda *args, **kwargs: _with_options(lambda: fast(*args, **kwargs), lambda: plain(*args, **kwargs))
 
 
 def _not_into_persistent_cache():
@@ -249,7 +243,7 @@ class CachedJit:
     def __init__(self, fn: Callable):
         self._fn = fn
         self._jit = eqx.filter_jit(fn, compiler_options=compiler_options())
-        self._jit_options = compiler_options() is not None
+        self._plain_jit = eqx.filter_jit(fn)
         self._name = f"{fn.__module__}.{fn.__qualname__}"
         self._memory: Dict[str, _Entry] = {}
         self._keys: Dict[tuple, Optional[str]] = {}
@@ -258,15 +252,7 @@ class CachedJit:
 
     def _jitted(self, *args, **kwargs):
         """The call through ``equinox.filter_jit`` (no store, or no faithful key)."""
-        if compiler_options() is None and self._jit_options:
-            self._jit, self._jit_options = eqx.filter_jit(self._fn), False
-        try:
-            return self._jit(*args, **kwargs)
-        except Exception as error:  # noqa: BLE001
-            if not _unknown_option(error):
-                raise
-            self._jit, self._jit_options = eqx.filter_jit(self._fn), False
-            return self._jit(*args, **kwargs)
+        return _with_options(lambda: self._jit(*args, **kwargs), lambda: self._plain_jit(*args, **kwargs))
 
     def _key(self, treedef, static, leaves) -> Optional[str]:
         """The entry's key (see the module docstring), remembered per call signature: forming the text
@@ -326,12 +312,8 @@ class CachedJit:
             lowered = traced.lower()
             _check_cancelled()
             with _not_into_persistent_cache():
-                try:
-                    compiled = lowered.compile(compiler_options=compiler_options())
-                except Exception as error:  # noqa: BLE001 - XLA raises a runtime error for an unknown option
-                    if not _unknown_option(error):
-                        raise
-                    compiled = lowered.compile()
+                compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
+                                         lowered.compile)
         finally:
             _BUILDING.discard(me)
             _SPANS.append((t0, time.perf_counter(), "build"))

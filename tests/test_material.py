@@ -219,7 +219,6 @@ def test_stored_colour_matrix_is_colour_sciences():
 def test_outputs_get_the_umask_or_the_replaced_files_permissions(tmp_path):
     """An atomic write goes through a private temporary (0600); the output itself gets what ``open`` would
     give under the umask, or keeps the mode of the file it replaces."""
-    import os
     import stat
 
     old = os.umask(0o022)
