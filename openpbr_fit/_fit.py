@@ -22,7 +22,9 @@ warm-started from the current best fit, while the Bayesian information criterion
 
 decreases by more than ``BIC_MARGIN`` and the cost by more than ``LAYER_MIN_GAIN`` (the first round
 extends both bases unless one is ``BASE_RATIO`` times worse; a candidate that a round has not started
-when another reaches the floor below is skipped).  ``s_min = max(16 eps, SIGNIFICANCE)`` (eps of the dtype):
+when another reaches the floor below, or fits to the noise, is skipped).  A structure whose residual is
+spatially white -- uncorrelated between neighbouring pixels, as noise is and a missing layer's misfit is
+not -- ends the search too (see ``WHITE_Z``).  ``s_min = max(16 eps, SIGNIFICANCE)`` (eps of the dtype):
 a fit already below it is not improved by more structure, so the search stops there.  Every
 candidate and its score is recorded.  A layer whose weight ends on 0 is removed from the chosen
 structure (its inputs are then disabled).  Where the problem has known local minima the
@@ -119,6 +121,23 @@ determine (e.g. a base lobe under a coat of the same IOR) have Jacobian columns 
 noise; scaled by their own tiny diagonal, the steps along them were large and every step was rejected
 (unfloored, the coated capture's refine stopped at 7e-5 relative RMSE; with this floor it reaches 3e-6;
 floored so in the search too, at 1e-6, the thin-film capture's search chose a wrong structure)."""
+WHITE_Z = 3.0
+WHITE_CORRELATION = 0.1
+WHITE_ISOLATION = 15.0
+WHITE_MIN_PAIRS = 200
+"""The search's noise test (:func:`_whiteness`): a structure whose residual on the search's samples is
+spatially white ends the search, as a fit below the floor does -- the residual correlation between
+samples of neighbouring pixels of one image is at most WHITE_CORRELATION and at most WHITE_Z standard
+errors above 0, over at least WHITE_MIN_PAIRS pairs, and the largest residuals are not isolated: their
+squares are at most WHITE_ISOLATION times their neighbours'.  A layer changes the prediction smoothly
+across the pixels of a smooth surface, so whatever it could still fit is correlated between neighbours;
+measurement noise is not.  On 1 % noise the right structure's residual measured z within ±1.5, every
+structure without a layer the data need z > 50 (coat, fuzz, thin film, anisotropy; noise-free, even the
+right structure's float32 residual is correlated, and the floor decides there).  The isolation test keeps
+a misfit confined to single pixels (a highlight narrower than a pixel, which no neighbour sees) from
+passing as noise: Gaussian noise gives 4-7 (its top 1 % against average neighbours), noise whose level
+varies across the image less (2.2 on a noisy copper capture), 20 spikes of 100 times the noise among 7000
+samples 60-80.  Data without images (MERL, tables) have no neighbours: the test does not apply."""
 SCREEN_STEPS = 8
 """Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
 twice as many more, and only the lowest-cost one goes on to convergence (successive halving)."""
@@ -211,7 +230,8 @@ class _Chunks:
 def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rtol: float, atol: float):
     """One solve of at most ``budget`` steps (a traced integer: ``lm`` only; the others run to
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
-    (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None).
+    (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None, the
+    residual vector at u, flattened).
     With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ and Jᵀr at u0 (its first step), which
     the fit's refine uses to sum the normal equations of any number of samples over chunks of one
     shape (the same executable as the search's)."""
@@ -219,9 +239,9 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
                 lambda_init=damping, box=problem.partition.box(u0.dtype))
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
         st = sol.stats
-        return sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"]
-    r = problem(sol.value)
-    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping, None
+        return sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"], st["residual"]
+    r = jnp.ravel(problem(sol.value))
+    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping, None, r
 
 
 def _summed_normal_equations(problems: Sequence[_Problem], u, solver: str, max_steps: int, rtol: float,
@@ -301,8 +321,9 @@ with a progress line after each."""
 def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: int, rtol: float, atol: float,
                      dtype, label: Optional[str], say: Callable[[str], None], damping: float = 1e-3,
                      cancelled: Callable[[], bool] = lambda: False, on_cost: Callable[[float], None] = lambda c: None):
-    """Up to ``steps`` solver steps from u0; returns (u, cost, converged, steps, JᵀJ or None, damping, why)
-    (why: '' or the reason the solver stopped unconverged, for the stock solvers).
+    """Up to ``steps`` solver steps from u0; returns (u, cost, converged, steps, JᵀJ or None, damping, why, r)
+    (why: '' or the reason the solver stopped unconverged, for the stock solvers; r: the residuals at u,
+    flattened).
 
     ``lm`` runs in pieces of :data:`PROGRESS_STEPS` steps (one compiled function: the budget and the
     damping are traced) and reports each piece through ``say`` when ``label`` is given; converged
@@ -311,21 +332,22 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
     told the cost after every piece.
     """
     if solver != "lm":
-        u, cost, result, n, jtj, _, _ = _run(problem, u0, device_array(max_steps + 1, np.int32),
-                                          device_array(damping, dtype), solver, max_steps, rtol, atol)
+        u, cost, result, n, jtj, _, _, r = _run(problem, u0, device_array(max_steps + 1, np.int32),
+                                             device_array(damping, dtype), solver, max_steps, rtol, atol)
         on_cost(float(cost))
-        return u, float(cost), bool(result == optx.RESULTS.successful), int(n), jtj, damping, _stop_reason(result)
+        return (u, float(cost), bool(result == optx.RESULTS.successful), int(n), jtj, damping, _stop_reason(result),
+                r)
     done, u, t0 = 0, u0, time.perf_counter()
     while True:
         budget = min(PROGRESS_STEPS if label else steps, steps - done)
-        u, cost, _, n, jtj, lam, _ = _run(problem, u, device_array(budget, np.int32), device_array(damping, dtype),
-                                       solver, max_steps, rtol, atol)
+        u, cost, _, n, jtj, lam, _, r = _run(problem, u, device_array(budget, np.int32),
+                                          device_array(damping, dtype), solver, max_steps, rtol, atol)
         done, cost, damping = done + int(n), float(cost), float(lam)
         on_cost(cost)
         finished = int(n) < budget
         if finished or done >= steps or not math.isfinite(cost) or cancelled():
             why = "" if math.isfinite(cost) else "non-finite cost"
-            return u, cost, finished and not why, done, jtj, damping, why
+            return u, cost, finished and not why, done, jtj, damping, why, r
         say(f"  {label}: step {done}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
 
 
@@ -360,6 +382,106 @@ def _dx_du(partition: Partition, u):
     return jnp.diag(jax.jacfwd(flat)(u))
 
 
+# ------------------------------------------------------------------------------------------ noise test
+
+def _neighbour_pairs(samples: Samples, sel: np.ndarray) -> Optional[np.ndarray]:
+    """(k, 2) positions in ``sel`` of pairs of samples from horizontally or vertically adjacent pixels of
+    one image; None for samples that are not pixels of a capture's images."""
+    width, height = samples.meta.width, samples.meta.height
+    if samples.meta.source != "capture" or width <= 0 or height <= 0:
+        return None
+    pixel = np.asarray(samples.pixel, np.int64)[sel]
+    key = np.asarray(samples.image, np.int64)[sel] * (width * height) + pixel
+    order = np.argsort(key, kind="stable")
+    ordered = key[order]
+    out = []
+    for offset, inside in ((1, pixel % width != width - 1), (width, pixel < width * (height - 1))):
+        target = key + offset
+        at = np.minimum(np.searchsorted(ordered, target), len(ordered) - 1)
+        hit = inside & (ordered[at] == target)
+        out.append(np.stack([np.nonzero(hit)[0], order[at[hit]]], axis=1))
+    return np.concatenate(out)
+
+
+SEARCH_PAIRS = 1000
+"""The search's subset holds at least this many neighbour pairs for the noise test (where the data have them)."""
+
+
+def _search_subset(n: int, pairs: Optional[np.ndarray]) -> np.ndarray:
+    """The search's fixed subset of SEARCH_SAMPLES of ``n`` samples (sorted indices): drawn at random; where
+    that holds fewer than SEARCH_PAIRS neighbour pairs (of ``pairs``, :func:`_neighbour_pairs` over all
+    samples) -- a capture much larger than the subset -- SEARCH_PAIRS random pairs are drawn first and
+    the rest at random."""
+    rng = np.random.default_rng(0)
+    subset = np.sort(rng.choice(n, SEARCH_SAMPLES, replace=False))
+    if pairs is None or len(pairs) < SEARCH_PAIRS:
+        return subset
+    inside = np.zeros(n, bool)
+    inside[subset] = True
+    if np.count_nonzero(inside[pairs[:, 0]] & inside[pairs[:, 1]]) >= SEARCH_PAIRS:
+        return subset
+    chosen = np.unique(pairs[rng.choice(len(pairs), SEARCH_PAIRS, replace=False)].ravel())
+    rest = np.setdiff1d(np.arange(n), chosen)
+    return np.sort(np.concatenate([chosen, rng.choice(rest, SEARCH_SAMPLES - len(chosen), replace=False)]))
+
+
+@dataclass(frozen=True)
+class Whiteness:
+    """How much a residual looks like noise: ``correlation`` between the residuals of neighbouring pixels
+    (per channel, pooled; 0 for white noise, near 1 for a smooth misfit), its ``z`` (correlation over its
+    standard error), ``isolation`` (the largest 1 % of the squared residuals over their neighbours', summed;
+    about 5 for noise, large for a misfit in single pixels) and the number of neighbour ``pairs``."""
+
+    correlation: float
+    z: float
+    isolation: float
+    pairs: int
+
+    @property
+    def white(self) -> bool:
+        """The search's noise test (see :data:`WHITE_Z`)."""
+        return (self.pairs >= WHITE_MIN_PAIRS and self.correlation <= WHITE_CORRELATION and self.z <= WHITE_Z
+                and self.isolation <= WHITE_ISOLATION)
+
+    def as_dict(self) -> Dict[str, Any]:
+        return {"neighbour_correlation": round(self.correlation, 4), "z": round(self.z, 2),
+                "isolation": round(self.isolation, 2), "pairs": self.pairs}
+
+
+def _whiteness(residual, pairs: Optional[np.ndarray]) -> Optional[Whiteness]:
+    """:class:`Whiteness` of residuals (n, channels) at neighbour ``pairs`` of :func:`_neighbour_pairs`; None
+    without pairs, or for a residual that is 0 or not finite.
+
+    The correlation is ρ = Σ r_i r_j / Σ (r_i² + r_j²)/2 over pairs and channels (the lag-one
+    autocorrelation that the Durbin–Watson statistic, d ≈ 2(1 − ρ), measures along a series); its
+    standard error is the delta method's for a ratio of sums, from the spread of r_i r_j − ρ (r_i² + r_j²)/2,
+    so that noise whose level varies between pixels is judged by its own spread."""
+    if pairs is None or len(pairs) == 0:
+        return None
+    r = np.asarray(residual, dtype=float)
+    r = r.reshape(len(r), -1)
+    if not np.all(np.isfinite(r)):
+        return None
+    a = (r[pairs[:, 0]] * r[pairs[:, 1]]).ravel()
+    b = (0.5 * (r[pairs[:, 0]] ** 2 + r[pairs[:, 1]] ** 2)).ravel()
+    total = float(b.sum())
+    if not total > 0:
+        return None
+    rho = float(a.sum()) / total
+    se = float(np.std(a - rho * b)) / float(b.mean()) / math.sqrt(a.size)
+    z = rho / se if se > 0 else (math.inf if rho > 0 else 0.0)
+    # isolation of the largest residuals: over the top 1 % of the samples that have a neighbour (by their squared
+    # residual summed over channels), the sum of their squares over the sum of their neighbours' mean squares
+    q = np.sum(r * r, axis=1)
+    i, j = np.concatenate([pairs[:, 0], pairs[:, 1]]), np.concatenate([pairs[:, 1], pairs[:, 0]])
+    count = np.bincount(i, minlength=len(q))
+    near = np.bincount(i, weights=q[j], minlength=len(q)) / np.maximum(count, 1)
+    paired = np.nonzero(count > 0)[0]
+    top = paired[np.argsort(q[paired])[::-1][:max(1, len(paired) // 100)]]
+    isolation = float(q[top].sum() / max(float(near[top].sum()), 1e-300))
+    return Whiteness(rho, z, isolation, int(len(pairs)))
+
+
 # ------------------------------------------------------------------------------------------ result
 
 @dataclass
@@ -374,6 +496,8 @@ class Candidate:
     seconds: float
     stop_reason: str = ""
     """Why the solver stopped unconverged, where it says (stock optimistix solvers), else ''."""
+    whiteness: Optional[Whiteness] = None
+    """Its residual's noise test on the search's samples (None where the samples have no neighbours)."""
 
     @property
     def label(self) -> str:
@@ -407,6 +531,10 @@ class FitResult:
     warnings: List[str]
     predicted: np.ndarray = field(repr=False, default=None)
     samples: Any = field(repr=False, default=None)
+    whiteness: Optional[Whiteness] = None
+    """The final residual's noise test over every sample (see :class:`Whiteness`): a neighbour correlation
+    near 0 says that what the material does not reproduce is noise; near 1, a smooth misfit that these
+    OpenPBR parameters cannot fit (None where the samples are not pixels of images)."""
 
     @property
     def parameters(self) -> Dict[str, Any]:
@@ -432,15 +560,21 @@ class FitResult:
             "std_errors": {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.std_errors.items()},
             "strongest_correlations": [[a, b, round(c, 4)] for a, b, c in self.correlations],
             "candidates": [
-                {"structure": c.label, "cost": c.cost, "free_parameters": c.k, "bic": c.bic,
-                 "converged": c.converged, "iterations": c.iterations, "seconds": round(c.seconds, 3)}
+                dict({"structure": c.label, "cost": c.cost, "free_parameters": c.k, "bic": c.bic,
+                      "converged": c.converged, "iterations": c.iterations, "seconds": round(c.seconds, 3)},
+                     **({"residual_whiteness": c.whiteness.as_dict()} if c.whiteness is not None else {}))
                 for c in self.candidates
             ],
             "criterion": f"BIC = m log(max(2 cost / m, max(16 eps, {SIGNIFICANCE})^2)) + k log m, layer kept "
                          f"when BIC falls by > {BIC_MARGIN}; search on <= {SEARCH_SAMPLES} samples (multi-starts "
                          f"screened by {SCREEN_STEPS}-step lm runs), refined on all unless the search's fit is "
-                         f"already at the dtype's rounding level or reproduces every sample to {REFINE_BELOW:g}",
+                         f"already at the dtype's rounding level or reproduces every sample to {REFINE_BELOW:g}; "
+                         f"the search also ends at a structure whose residual is spatially white: neighbour "
+                         f"correlation <= {WHITE_CORRELATION} and <= {WHITE_Z} standard errors above 0 (>= "
+                         f"{WHITE_MIN_PAIRS} pairs), the top 1 % of squared residuals <= {WHITE_ISOLATION} "
+                         f"times their neighbours'",
             "residual": "relative: (pred - obs) / (|obs| + 0.01 mean|obs_c| + 1e-6)",
+            **({"residual_whiteness": self.whiteness.as_dict()} if self.whiteness is not None else {}),
             "warnings": list(self.warnings),
         }
 
@@ -452,6 +586,10 @@ class FitResult:
             f"  relative RMSE {m['relative_rmse']:.3g}, RMSE {m['rmse']:.3g}, PSNR {m['psnr_db']:.1f} dB, "
             f"{self.samples_used} samples",
         ]
+        if self.whiteness is not None:
+            w = self.whiteness
+            lines.append(f"  residual neighbour correlation {w.correlation:.3f} (z {w.z:.1f}): "
+                         + ("white, like noise" if w.white else "not white: a misfit the fit leaves"))
         for k in self.free:
             v = self.material.parameters[k]
             se = self.std_errors.get(k)
@@ -642,9 +780,10 @@ def fit(
 
         everything = np.arange(len(samples))
         coarse = len(samples) > SEARCH_SAMPLES
-        subset = (np.sort(np.random.default_rng(0).choice(len(samples), SEARCH_SAMPLES, replace=False))
-                  if coarse else everything)
+        pairs_all = _neighbour_pairs(samples, everything)  # for the noise test (see WHITE_Z)
+        subset = _search_subset(len(samples), pairs_all) if coarse else everything
         arrays_search = arrays_of(subset)
+        pairs_search = _neighbour_pairs(samples, subset)
         # every sample in chunks of the search's shape: the refine, the predictions and the curvature
         # below reuse the search's compiled functions (see _Chunks); only one chunk's Jacobian at a time
         chunks = _Chunks({k: np.asarray(a) for k, a in columns.items()}, len(subset), host)
@@ -673,7 +812,7 @@ def fit(
                         return fit_candidate(base, layers, *args, **kwargs)
                 except _aot.Cancelled:
                     say(f"{'+'.join((base,) + tuple(layers)):40s} stopped: a candidate queued before it reached "
-                        "the floor")
+                        "the floor or the noise")
                     return None
                 finally:
                     seat.end()
@@ -689,8 +828,9 @@ def fit(
             if key in seen and not final:
                 return seen[key]
             if not final and round_over is not None and round_over.is_set():
-                # a candidate queued before it already fits below the floor: not even compiled
-                say(f"{'+'.join((base,) + tuple(layers)):40s} skipped: a candidate queued before it reached the floor")
+                # a candidate queued before it already fits below the floor or to the noise: not even compiled
+                say(f"{'+'.join((base,) + tuple(layers)):40s} skipped: a candidate queued before it reached the "
+                    "floor or the noise")
                 return None
             t0 = time.perf_counter()
             values0 = _layer_values(base, layers, warm, est, from_data=from_data and colours_from_data)
@@ -753,18 +893,18 @@ def fit(
                 kept = []
                 for run, part, problem, v in runs[:max(2, len(runs) // 4)]:
                     if not run[2]:
-                        u, cost, ok, n, jtj, lam, _ = run
+                        u, cost, ok, n, jtj, lam, _, _ = run
                         more = _solve_in_pieces(problem, u, 2 * SCREEN_STEPS, screener, max_steps, tol_r, tol_a,
                                                 jdt, None, say, lam, cancelled, floor_watch)
                         run = more[:3] + (n + more[3],) + more[4:]
                     kept.append((run, part, problem, v))
                 runs = sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
-            (u, cost, ok, steps, jtj, lam, why), part, problem, v_start = runs[0]
+            (u, cost, ok, steps, jtj, lam, why, resid), part, problem, v_start = runs[0]
             if screen and (not ok or solver != screener) and not cancelled():
                 # the best screened start goes on to convergence, with the named solver
-                u, cost, ok, more, jtj, lam, why = _solve_in_pieces(problem, u, max_steps - steps, solver, max_steps,
-                                                               tol_r, tol_a, jdt, label, say, lam, cancelled,
-                                                               floor_watch)
+                u, cost, ok, more, jtj, lam, why, resid = _solve_in_pieces(
+                    problem, u, max_steps - steps, solver, max_steps, tol_r, tol_a, jdt, label, say, lam, cancelled,
+                    floor_watch)
                 steps += more
             if not final and search_over.is_set():
                 return None  # a straggler of a finished round (see _gather_round): its result is not used
@@ -772,7 +912,11 @@ def fit(
             # the residual variance is floored at the dtype's rounding level: below it, a better fit only
             # fits rounding noise and must not buy a layer
             bic = m_data * math.log(max(2.0 * cost / m_data, variance_floor)) + k * math.log(m_data)
-            cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0, why)
+            white = (_whiteness(np.asarray(resid).reshape(m_data // 3, 3), pairs_search)
+                     if not final and data is arrays_search else None)
+            if white is not None and white.white and round_over is not None:
+                round_over.set()  # as at the floor: no later candidate of the round can fit more than noise
+            cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0, why, white)
             if final:
                 fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
                                    start=v_start)
@@ -851,7 +995,18 @@ def fit(
                 # ... and the worse base is extended only when it is not far off (a metal under a film can
                 # look like a dielectric, but a base BASE_RATIO times worse than the other is not that)
                 parents = [c for c in parents if c.cost <= BASE_RATIO * parents[0].cost or c is parents[0]]
-                while 2.0 * best.cost / arrays_search["observed"].size > variance_floor:
+
+                def settled(c: Candidate) -> bool:
+                    """Below the floor, or its residual is noise: more structure has nothing left to fit."""
+                    if 2.0 * c.cost / arrays_search["observed"].size <= variance_floor:
+                        return True
+                    if c.whiteness is not None and c.whiteness.white:
+                        say(f"{c.label:40s} residual is spatially white (neighbour correlation "
+                            f"{c.whiteness.correlation:.3f}, z {c.whiteness.z:.1f}): the search stops")
+                        return True
+                    return False
+
+                while not settled(best):
                     jobs = []
                     for parent in parents:
                         warm = values_of((parent.base, tuple(sorted(parent.layers))))
@@ -1071,6 +1226,7 @@ def fit(
         pred = chunks.predict(part, f["structure"], _as_dtype_values(values, jdt))
 
     metrics, per_image = _metrics(samples, obs, pred)
+    whiteness = _whiteness((pred - obs) * weights_all, pairs_all)
     wall = time.perf_counter() - t_start
     result = FitResult(
         material=material, structure=structure_of(values), candidate=best, candidates=candidates,
@@ -1079,13 +1235,15 @@ def fit(
         samples_used=len(samples), samples_dropped=samples.dropped.as_dict(), solver=solver,
         iterations=best.iterations, converged=best.converged, wall_time=wall, compile_time=_compile_time(compile_spans, t_start),
         history=history, warnings=warnings_out, predicted=pred, samples=samples,
+        whiteness=whiteness,
     )
     material.fit = result.fit_section()
     return result
 
 
 class _Round:
-    """Which candidates of a layer round, by queue position, fit below the floor.
+    """Which candidates of a layer round, by queue position, fit below the floor (or, once solved, to the
+    noise: see :data:`WHITE_Z`; "reaches the floor" below means either).
 
     The first candidate in queue order that reaches the floor decides the round: a candidate queued
     after it is skipped before it starts and stopped between solver pieces (it is not considered), while

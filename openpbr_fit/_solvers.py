@@ -17,6 +17,9 @@
   ``Jᵀr`` vanishes, or when λ has grown past ``lambda_max`` (no descent direction is left at this
   precision).
 
+The solution's ``stats`` hold the last accepted point's cost, ``JᵀJ``, ``Jᵀr``, damping and residual
+vector (flattened; the fit's structure search tests it for spatial whiteness).
+
 Its arithmetic is a pair of pure functions (:func:`lm_proposal`, :func:`lm_judgement`), which
 :func:`solve_summed` also drives from the host for normal equations summed over sample chunks.
 
@@ -51,6 +54,7 @@ class _LMState(eqx.Module):
     terminate: Bool[Array, ""]
     num_steps: Int[Array, ""]
     num_accepted: Int[Array, ""]
+    residual: Float[Array, " m"]
     aux: Any
 
 
@@ -164,11 +168,13 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         # Jacobian are traced once, in ``step``.
         dtype = jax.tree_util.tree_leaves(f_struct)[0].dtype
         p = y.shape[0]
+        m = sum(int(np.prod(leaf.shape)) for leaf in jax.tree_util.tree_leaves(f_struct))
         aux = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), aux_struct)
         return _LMState(
             cost=jnp.asarray(jnp.inf, dtype), jtj=jnp.zeros((p, p), dtype), jtr=jnp.zeros((p,), dtype),
             lam=jnp.asarray((options or {}).get("lambda_init", self.lambda_init), dtype), nu=jnp.asarray(2.0, dtype),
-            terminate=jnp.array(False), num_steps=jnp.array(0), num_accepted=jnp.array(0), aux=aux,
+            terminate=jnp.array(False), num_steps=jnp.array(0), num_accepted=jnp.array(0),
+            residual=jnp.zeros((m,), dtype), aux=aux,
         )
 
     def step(self, fn, y, args, options, state: _LMState, tags):
@@ -186,7 +192,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         state = _LMState(
             cost=pick(cost_try, state.cost), jtj=pick(jtj_try, state.jtj), jtr=pick(jtr_try, state.jtr), lam=lam,
             nu=nu, terminate=terminate, num_steps=state.num_steps + 1,
-            num_accepted=state.num_accepted + jnp.where(accept, 1, 0),
+            num_accepted=state.num_accepted + jnp.where(accept, 1, 0), residual=pick(r_try, state.residual),
             aux=jax.tree_util.tree_map(pick, aux_try, state.aux),
         )
         return pick(y_try, y), state, state.aux
@@ -200,7 +206,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def postprocess(self, fn, y, aux, args, options, state: _LMState, tags, result):
         return y, aux, {"num_accepted": state.num_accepted, "cost": state.cost, "lambda": state.lam,
-                        "jtj": state.jtj, "jtr": state.jtr}
+                        "jtj": state.jtj, "jtr": state.jtr, "residual": state.residual}
 
 
 _RANK_SAFE = lx.AutoLinearSolver(well_posed=False)

@@ -75,7 +75,7 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
         # when the relative-decrease test passes)
         for steps in (3, 6):
             u_h, cost_h, ok_h, n_h, jtj_h, _, _ = _solvers.solve_summed(normal, u0, m, steps=steps, rtol=1e-9, box=box)
-            u_t, cost_t, _, n_t, jtj_t, _, _ = _fit._run(whole, u0, device_array(steps, np.int32), lam0, "lm", 100,
+            u_t, cost_t, _, n_t, jtj_t, _, _, _ = _fit._run(whole, u0, device_array(steps, np.int32), lam0, "lm", 100,
                                                          1e-9, 1e-10)
             assert n_h == int(n_t)
             np.testing.assert_allclose(np.asarray(u_h), np.asarray(u_t), rtol=1e-8, atol=1e-10)

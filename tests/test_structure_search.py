@@ -8,8 +8,10 @@ runs on a fixed 6000-sample subset, so captures share the compiled solves of com
 """
 
 import json
+import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import openpbr_fit as opf
@@ -50,17 +52,131 @@ def test_search_picks_the_true_structure(name):
         assert "specular_roughness" in r.undetermined
 
 
-def test_noisy_metal_gains_no_layer(tmp_path):
-    """The copper example with 1 % noise, rendered like data_synthetic/metal.  Each layer candidate lowers
-    the cost only by fitting noise (and by its longer warm-started solve): without LAYER_MIN_GAIN the search
-    took a thin film for structure (cost 0.02129 against the bare metal's 0.02136)."""
+def _grid_samples(width, height, images):
+    """Samples of every pixel of ``images`` images of width x height (only their indices matter here)."""
+    from openpbr_fit._capture import Samples, SamplesMeta
+
+    n = width * height * images
+    up = np.tile([0.0, 0.0, 1.0], (n, 1))
+    meta = SamplesMeta(source="capture", width=width, height=height, lights_per_image=(1,) * images)
+    return Samples.from_arrays(up, up[:, None, :], np.ones((n, 3)), pixel=np.tile(np.arange(width * height), images),
+                               image=np.repeat(np.arange(images), width * height), meta=meta)
+
+
+def test_neighbour_pairs_stay_within_a_row_and_an_image():
+    from openpbr_fit._fit import _neighbour_pairs
+
+    w, h = 5, 4
+    s = _grid_samples(w, h, 2)
+    sel = np.random.default_rng(1).permutation(len(s))  # any order of the samples
+    pairs = _neighbour_pairs(s, sel)
+    image, pixel = np.asarray(s.image)[sel], np.asarray(s.pixel)[sel]
+    a, b = pairs[:, 0], pairs[:, 1]
+    assert np.all(image[a] == image[b])
+    row_a, col_a, row_b, col_b = pixel[a] // w, pixel[a] % w, pixel[b] // w, pixel[b] % w
+    assert np.all(np.abs(row_a - row_b) + np.abs(col_a - col_b) == 1)  # 4-neighbours only
+    assert len(pairs) == 2 * ((w - 1) * h + w * (h - 1))  # and all of them, once
+    assert len({tuple(sorted(p)) for p in pairs.tolist()}) == len(pairs)
+    # a sample without its neighbour in the selection has no pair; data without images have none
+    assert len(_neighbour_pairs(s, sel[::2])) < len(pairs) // 2
+    table = Samples_without_images(s)
+    assert _neighbour_pairs(table, np.arange(len(table))) is None
+
+
+def Samples_without_images(s):
+    from openpbr_fit._capture import SamplesMeta
+
+    return type(s).from_arrays(np.asarray(s.wo), np.asarray(s.wi), np.asarray(s.observed), meta=SamplesMeta(source="table"))
+
+
+def test_whiteness_tells_noise_from_a_smooth_misfit():
+    from openpbr_fit._fit import _neighbour_pairs, _whiteness
+
+    w, h = 48, 48
+    s = _grid_samples(w, h, 3)
+    everything = np.arange(len(s))
+    pairs = _neighbour_pairs(s, everything)
+    rng = np.random.default_rng(0)
+    noise = rng.normal(size=(len(s), 3))
+    x = (np.asarray(s.pixel) % w) / w
+    smooth = np.sin(6.0 * x)[:, None] * np.array([1.0, 0.5, 0.2])
+    assert _whiteness(0.01 * noise, pairs).white
+    # noise whose level varies tenfold across the image is still noise
+    assert _whiteness(0.01 * noise * (1 + 9 * x)[:, None], pairs).white
+    # a smooth misfit of a seventh of the noise's RMS (2 % of its variance) is not
+    mixed = _whiteness(0.01 * noise + 0.0033 * smooth, pairs)
+    assert not mixed.white and mixed.z > 3 and mixed.correlation < 0.1
+    assert not _whiteness(smooth, pairs).white and _whiteness(smooth, pairs).correlation > 0.9
+    # a misfit confined to single pixels (a highlight narrower than a pixel) correlates with no
+    # neighbour, but stands out from its neighbours as noise does not
+    spikes = 0.01 * noise
+    spikes[rng.choice(len(s), 20, replace=False)] += 1.0
+    spiky = _whiteness(spikes, pairs)
+    assert abs(spiky.correlation) < 0.05 and spiky.isolation > 4 * _whiteness(noise, pairs).isolation
+    assert not spiky.white
+    # too few pairs decide nothing; no pairs or a zero residual give no test at all
+    few = _neighbour_pairs(s, everything[:40])
+    assert not _whiteness(0.01 * noise[:40], few).white
+    assert _whiteness(noise, None) is None and _whiteness(np.zeros_like(noise), pairs) is None
+
+
+def test_search_subset_of_a_large_capture_holds_neighbour_pairs():
+    from openpbr_fit import _fit
+
+    big = _grid_samples(160, 160, 3)  # 76800 samples: a random 6000 hold few neighbour pairs
+    pairs = _fit._neighbour_pairs(big, np.arange(len(big)))
+    subset = _fit._search_subset(len(big), pairs)
+    assert len(subset) == _fit.SEARCH_SAMPLES and np.all(np.diff(subset) > 0)
+    assert len(_fit._neighbour_pairs(big, subset)) >= _fit.SEARCH_PAIRS
+    plain = np.sort(np.random.default_rng(0).choice(len(big), _fit.SEARCH_SAMPLES, replace=False))
+    assert len(_fit._neighbour_pairs(big, plain)) < _fit.SEARCH_PAIRS
+    # where the random subset already holds enough pairs (a 64x64 capture), it is kept as it is
+    small = _grid_samples(64, 64, 8)
+    sub = _fit._search_subset(len(small), _fit._neighbour_pairs(small, np.arange(len(small))))
+    np.testing.assert_array_equal(sub, np.sort(np.random.default_rng(0).choice(len(small), _fit.SEARCH_SAMPLES,
+                                                                                replace=False)))
+
+
+@pytest.fixture(scope="module")
+def noisy_copper(tmp_path_factory):
+    """The copper example with 1 % noise, rendered like data_synthetic/metal."""
     examples = Path(__file__).parent / "data" / "openpbr_spec" / "examples"
     copper = opf.Material.load(examples / "open_pbr_copper.mtlx")
-    cap = opf.write_capture(tmp_path / "copper", copper, DATA / "metal", noise=0.01, seed=1)
-    r = opf.fit(cap)
+    return opf.write_capture(tmp_path_factory.mktemp("noisy") / "copper", copper, DATA / "metal", noise=0.01, seed=1)
+
+
+def test_noisy_metal_gains_no_layer(noisy_copper, monkeypatch):
+    """With the noise test off, every layer candidate is tried: each lowers the cost only by fitting noise
+    (and by its longer warm-started solve), and without LAYER_MIN_GAIN the search took a thin film for
+    structure (cost 0.02129 against the bare metal's 0.02136)."""
+    from openpbr_fit import _fit
+
+    monkeypatch.setattr(_fit, "WHITE_Z", -math.inf)  # no residual passes the noise test
+    r = opf.fit(noisy_copper)
     labels = [c.label for c in r.candidates]
     assert r.candidate.label == "metal", labels
     assert any("+thin_film" in l for l in labels)  # the layers were tried, and refused
+
+
+def test_noisy_metal_ends_the_search_at_the_noise(noisy_copper):
+    """The bare metal's residual is white noise: the search ends there, without a layer round, and the
+    result says that its residual is noise."""
+    r = opf.fit(noisy_copper)
+    labels = sorted(c.label for c in r.candidates)
+    assert r.candidate.label == "metal"
+    assert labels == ["dielectric+anisotropic", "metal+anisotropic"], labels
+    metal = next(c for c in r.candidates if c.base == "metal")
+    assert metal.whiteness is not None and metal.whiteness.white
+    assert metal.whiteness.z < 2.0  # (its correlation, -0.1, has a wide error: the noise is 1 % of
+    # the highlight's level and far less elsewhere)
+    # the dielectric base misfits the metal smoothly: its residual is anything but white
+    dielectric = next(c for c in r.candidates if c.base == "dielectric")
+    assert not dielectric.whiteness.white and dielectric.whiteness.z > 10
+    sec = r.fit_section()
+    assert sec["residual_whiteness"]["neighbour_correlation"] == pytest.approx(r.whiteness.correlation, abs=1e-4)
+    assert r.whiteness.white and r.whiteness.pairs > metal.whiteness.pairs  # every sample's neighbours
+    assert all("residual_whiteness" in c for c in sec["candidates"])
+    assert "white" in repr(r)
 
 
 def test_a_decided_round_does_not_wait_for_later_stragglers():
