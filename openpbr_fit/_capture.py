@@ -41,6 +41,12 @@ is the adaptation used by the OpenColorIO ACES configs and MaterialX's ``lin_rec
 ``acescg`` transform), after the IEC 61966-2-1 sRGB EOTF for ``srgb_texture``. Light colours in
 capture.json are linear quantities: for ``srgb_texture`` they are taken as linear Rec.709 (only
 the pixel values are decoded).
+
+``quantum[s]`` bounds the rounding of an integer image's code values in the units of ``observed``:
+half a code step, decoded at the pixel's code value (the larger of ``decode(v + h) - decode(v)`` and
+``decode(v) - decode(v - h)``, with ``h = 0.5 / code_max``) and carried through the colour matrix by its
+absolute values: the largest error that rounding each Rec.709 channel can give an ACEScg channel.  It is 0 for float images and
+for MERL and table data.
 """
 
 from __future__ import annotations
@@ -178,7 +184,8 @@ class Samples(eqx.Module):
     exposure (N,). observed (N, 3): ACEScg pixel value (or table value). pixel (N,): flat pixel
     index ``row * width + column`` (MERL: flat bin index; table: row). image (N,): image index.
     light (N, L): index of the light in its image's ``lights`` list, -1 for padding.
-    dropped, meta: static.
+    quantum (N, 3): bound on the rounding of an integer image's code values, in observed units (see the
+    module docstring; 0 for float data).  dropped, meta: static.
     """
 
     wo: Any
@@ -189,6 +196,7 @@ class Samples(eqx.Module):
     pixel: Any
     image: Any
     light: Any
+    quantum: Any
     dropped: DropCounts = eqx.field(static=True, default=DropCounts())
     meta: SamplesMeta = eqx.field(static=True, default=SamplesMeta())
 
@@ -210,6 +218,7 @@ class Samples(eqx.Module):
         dropped: DropCounts = DropCounts(),
         meta: SamplesMeta | None = None,
         unit_tolerance: float = 1e-3,
+        quantum=None,
     ) -> "Samples":
         """Validated construction from arrays (e.g. gonioreflectometer data).
 
@@ -219,6 +228,8 @@ class Samples(eqx.Module):
         observed and (when given) illuminance are converted from ``color_space`` to ACEScg
         (linear spaces only); the default unit illuminance stays exactly 1 (white).
         Directions must be unit within ``unit_tolerance`` and are renormalised.
+        ``quantum`` (N, 3) or (N,), >= 0, in ``color_space``: a bound on the rounding of each observed value
+        (default 0: exact values), carried to ACEScg by the colour matrix's absolute values.
         """
         file = None if meta is None else (meta.path or None)
         space = canonical_color_space(color_space, file=file, key="color_space")
@@ -258,8 +269,13 @@ class Samples(eqx.Module):
             exposure = np.broadcast_to(exposure, (n,)).copy()
         except ValueError:
             raise CaptureError(file, "exposure", f"expected shape ({n},), got {exposure.shape}") from None
+        quantum = np.zeros((n, 3)) if quantum is None else np.asarray(quantum, dtype=np.float64)
+        if quantum.ndim == 1 and quantum.shape[0] == n:
+            quantum = np.repeat(quantum[:, None], 3, axis=1)
+        if quantum.shape != (n, 3):
+            raise CaptureError(file, "quantum", f"expected shape ({n}, 3) or ({n},), got {quantum.shape}")
         for name, arr in (("wo", wo), ("wi", wi), ("observed", observed), ("illuminance", illuminance),
-                          ("exposure", exposure)):
+                          ("exposure", exposure), ("quantum", quantum)):
             bad = ~np.isfinite(arr)
             if bad.any():
                 row = int(np.argwhere(bad)[0][0])
@@ -271,8 +287,11 @@ class Samples(eqx.Module):
             raise CaptureError(file, "illuminance", "expected illuminance >= 0")
         if (exposure <= 0).any():
             raise CaptureError(file, "exposure", "expected exposure > 0")
+        if (quantum < 0).any():
+            raise CaptureError(file, "quantum", "expected quantum >= 0 (a bound on the rounding of observed)")
         m = rgb_to_acescg_matrix(space)
         observed = observed @ m.T
+        quantum = quantum @ np.abs(m).T
         if convert_illuminance:
             illuminance = illuminance @ m.T
 
@@ -287,7 +306,7 @@ class Samples(eqx.Module):
         if meta is None:
             meta = SamplesMeta(source="arrays", color_space=color_space)
         return cls(wo=wo, wi=wi, illuminance=illuminance, exposure=exposure, observed=observed,
-                   pixel=pixel, image=image, light=light, dropped=dropped, meta=meta)
+                   pixel=pixel, image=image, light=light, quantum=quantum, dropped=dropped, meta=meta)
 
     # -- helpers -----------------------------------------------------------------------------
 
@@ -310,7 +329,8 @@ class Samples(eqx.Module):
             return a[index]
         return dataclasses.replace(self, wo=take(self.wo), wi=take(self.wi), illuminance=take(self.illuminance),
                                    exposure=take(self.exposure), observed=take(self.observed),
-                                   pixel=take(self.pixel), image=take(self.image), light=take(self.light))
+                                   pixel=take(self.pixel), image=take(self.image), light=take(self.light),
+                                   quantum=take(self.quantum))
 
     def subsample(self, max_samples: int, seed: int = 0) -> "Samples":
         """At most ``max_samples`` samples drawn without replacement (sorted, reproducible)."""
@@ -329,7 +349,8 @@ class Samples(eqx.Module):
         i = lambda a: jnp.asarray(a, dtype=jnp.int32)  # noqa: E731
         return dataclasses.replace(self, wo=f(self.wo), wi=f(self.wi), illuminance=f(self.illuminance),
                                    exposure=f(self.exposure), observed=f(self.observed),
-                                   pixel=i(self.pixel), image=i(self.image), light=i(self.light))
+                                   pixel=i(self.pixel), image=i(self.image), light=i(self.light),
+                                   quantum=f(self.quantum))
 
 
 def predicted(samples: Samples, value_fn: Callable, emission_fn: Callable | None = None):
@@ -706,7 +727,8 @@ def _read_image(path: Path, key: str, width: int, height: int, *, channels: str 
     channels "rgb": 1 channel is replicated, >= 3 channels use the first three, 2 is an error.
     channels "one": exactly one channel. channels "xyz": at least 3, first three.
     Integer images are scaled to [0, 1]; ``clipped`` marks pixels at the maximum code value of an
-    8/16-bit image in any used channel.
+    8/16-bit image in any used channel.  Returns (values, clipped, half_step): half a code step on that
+    [0, 1] scale (0 for a float image).
     """
     import OpenImageIO as oiio
 
@@ -749,7 +771,7 @@ def _read_image(path: Path, key: str, width: int, height: int, *, channels: str 
     else:
         clipped = np.zeros((height, width), dtype=bool)
         values = data.astype(np.float64)
-    return values, clipped
+    return values, clipped, (0.5 / int_max if int_max is not None else 0.0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -859,8 +881,8 @@ def compute_geometry(camera: Camera, geometry: Geometry) -> PixelGeometry:
         wo = -dirs
     elif isinstance(geometry, MapsGeometry):
         w, h = camera.width, camera.height
-        pos_img, _ = _read_image(geometry.position, "geometry.position", w, h, channels="xyz")
-        nrm_img, _ = _read_image(geometry.normal, "geometry.normal", w, h, channels="xyz")
+        pos_img, _, _ = _read_image(geometry.position, "geometry.position", w, h, channels="xyz")
+        nrm_img, _, _ = _read_image(geometry.normal, "geometry.normal", w, h, channels="xyz")
         x = pos_img.reshape(p, 3)
         n_raw = nrm_img.reshape(p, 3)
         ok = np.isfinite(x).all(-1) & np.isfinite(n_raw).all(-1) & (np.linalg.norm(
@@ -874,7 +896,7 @@ def compute_geometry(camera: Camera, geometry: Geometry) -> PixelGeometry:
         hit = ok & (np.sum(n * wo, -1) > 0)
         default_t = _tangent_from_axis(np.array([0.0, 1.0, 0.0]), n)
         if geometry.tangent is not None:
-            tan_img, _ = _read_image(geometry.tangent, "geometry.tangent", w, h, channels="xyz")
+            tan_img, _, _ = _read_image(geometry.tangent, "geometry.tangent", w, h, channels="xyz")
             t_raw = tan_img.reshape(p, 3)
             t_raw = np.where(np.isfinite(t_raw), t_raw, 0.0)
             t_proj = t_raw - np.sum(t_raw * n, -1, keepdims=True) * n
@@ -932,7 +954,7 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
 
     mask_ok = np.ones(p, dtype=bool)
     if desc.mask is not None:
-        mvals, _ = _read_image(desc.mask, "mask", w, h, channels="one")
+        mvals, _, _ = _read_image(desc.mask, "mask", w, h, channels="one")
         mvals = mvals.reshape(p)
         if not np.isfinite(mvals).all():
             raise CaptureError(desc.mask, "mask", "mask has non-finite values; expected 0 (ignore) or non-zero (use)")
@@ -942,12 +964,12 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
     wo_local = geom.to_local(geom.wo)
     # per-light local directions and illuminance at every pixel (independent of the image data)
     counts = dict(miss=0, masked=0, nonfinite=0, clipped=0)
-    parts: dict[str, list] = {k: [] for k in ("wo", "wi", "ill", "exp", "obs", "pix", "img", "lig")}
+    parts: dict[str, list] = {k: [] for k in ("wo", "wi", "ill", "exp", "obs", "pix", "img", "lig", "qua")}
     any_lit = False
     unlit_images: list[int] = []
     for k, entry in enumerate(desc.images):
         key = f"images[{k}].file"
-        values, clipped = _read_image(entry.path, key, w, h, channels="rgb")
+        values, clipped, half_step = _read_image(entry.path, key, w, h, channels="rgb")
         values = values.reshape(p, 3)
         clipped = clipped.reshape(p)
         finite = np.isfinite(values).all(-1)
@@ -968,6 +990,14 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
         if space == "srgb_texture":
             lin = srgb_eotf(lin)
         obs = lin @ m.T
+        # the code values' rounding, decoded at each value and carried through the matrix (module docstring)
+        if half_step > 0:
+            lo, hi = np.clip(values[idx] - half_step, 0.0, None), values[idx] + half_step
+            if space == "srgb_texture":
+                lo, hi = srgb_eotf(lo), srgb_eotf(hi)
+            quantum = np.maximum(hi - lin, lin - lo) @ np.abs(m).T
+        else:
+            quantum = np.zeros_like(obs)
         wi = np.zeros((q, n_l, 3))
         wi[..., 2] = 1.0
         ill = np.zeros((q, n_l, 3))
@@ -993,6 +1023,7 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
         parts["ill"].append(ill)
         parts["exp"].append(np.full(q, entry.exposure))
         parts["obs"].append(obs)
+        parts["qua"].append(quantum)
         parts["pix"].append(idx.astype(np.int32))
         parts["img"].append(np.full(q, k, dtype=np.int32))
         parts["lig"].append(lig)
@@ -1017,7 +1048,8 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
                        files=tuple(e.file for e in desc.images), width=w, height=h,
                        lights_per_image=tuple(len(e.lights) for e in desc.images))
     return Samples(wo=wo_l, wi=cat["wi"], illuminance=cat["ill"], exposure=cat["exp"], observed=cat["obs"],
-                   pixel=cat["pix"], image=cat["img"], light=cat["lig"], dropped=DropCounts(**counts), meta=meta)
+                   pixel=cat["pix"], image=cat["img"], light=cat["lig"], quantum=cat["qua"],
+                   dropped=DropCounts(**counts), meta=meta)
 
 
 # ------------------------------------------------------------------------------------------------

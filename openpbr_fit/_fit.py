@@ -403,6 +403,11 @@ def _neighbour_pairs(samples: Samples, sel: np.ndarray) -> Optional[np.ndarray]:
     return np.concatenate(out)
 
 
+ROUNDING_SHARE = 0.99
+"""A structure that reproduces at least this share of the search's observed values to within their image's
+rounding (``Samples.quantum``: half a code step of an 8/16-bit image, decoded) ends the search, as the
+floor does: an integer image cannot tell it from a better fit.  Float data have no such bound."""
+
 SEARCH_PAIRS = 1000
 """The search's subset holds at least this many neighbour pairs for the noise test (where the data have them)."""
 
@@ -498,6 +503,9 @@ class Candidate:
     """Why the solver stopped unconverged, where it says (stock optimistix solvers), else ''."""
     whiteness: Optional[Whiteness] = None
     """Its residual's noise test on the search's samples (None where the samples have no neighbours)."""
+    within_rounding: Optional[float] = None
+    """The share of the search's observed values it reproduces to within their code values' rounding
+    (None for float data)."""
 
     @property
     def label(self) -> str:
@@ -535,6 +543,9 @@ class FitResult:
     """The final residual's noise test over every sample (see :class:`Whiteness`): a neighbour correlation
     near 0 says that what the material does not reproduce is noise; near 1, a smooth misfit that these
     OpenPBR parameters cannot fit (None where the samples are not pixels of images)."""
+    within_rounding: Optional[float] = None
+    """The share of every observed value that the fit reproduces to within its code value's rounding
+    (``Samples.quantum``; None for float data)."""
 
     @property
     def parameters(self) -> Dict[str, Any]:
@@ -562,7 +573,8 @@ class FitResult:
             "candidates": [
                 dict({"structure": c.label, "cost": c.cost, "free_parameters": c.k, "bic": c.bic,
                       "converged": c.converged, "iterations": c.iterations, "seconds": round(c.seconds, 3)},
-                     **({"residual_whiteness": c.whiteness.as_dict()} if c.whiteness is not None else {}))
+                     **({"residual_whiteness": c.whiteness.as_dict()} if c.whiteness is not None else {}),
+                     **({"within_rounding": round(c.within_rounding, 5)} if c.within_rounding is not None else {}))
                 for c in self.candidates
             ],
             "criterion": f"BIC = m log(max(2 cost / m, max(16 eps, {SIGNIFICANCE})^2)) + k log m, layer kept "
@@ -572,9 +584,11 @@ class FitResult:
                          f"the search also ends at a structure whose residual is spatially white: neighbour "
                          f"correlation <= {WHITE_CORRELATION} and <= {WHITE_Z} standard errors above 0 (>= "
                          f"{WHITE_MIN_PAIRS} pairs), the top 1 % of squared residuals <= {WHITE_ISOLATION} "
-                         f"times their neighbours'",
+                         f"times their neighbours', or that reproduces >= {ROUNDING_SHARE:.0%} of an integer "
+                         f"image's values to within their rounding",
             "residual": "relative: (pred - obs) / (|obs| + 0.01 mean|obs_c| + 1e-6)",
             **({"residual_whiteness": self.whiteness.as_dict()} if self.whiteness is not None else {}),
+            **({"within_rounding": round(self.within_rounding, 5)} if self.within_rounding is not None else {}),
             "warnings": list(self.warnings),
         }
 
@@ -784,6 +798,8 @@ def fit(
         subset = _search_subset(len(samples), pairs_all) if coarse else everything
         arrays_search = arrays_of(subset)
         pairs_search = _neighbour_pairs(samples, subset)
+        quantum = np.asarray(samples.quantum, dtype=float)
+        rounding_search = (quantum * weights_all)[subset] if np.any(quantum > 0) else None  # as residuals
         # every sample in chunks of the search's shape: the refine, the predictions and the curvature
         # below reuse the search's compiled functions (see _Chunks); only one chunk's Jacobian at a time
         chunks = _Chunks({k: np.asarray(a) for k, a in columns.items()}, len(subset), host)
@@ -912,11 +928,15 @@ def fit(
             # the residual variance is floored at the dtype's rounding level: below it, a better fit only
             # fits rounding noise and must not buy a layer
             bic = m_data * math.log(max(2.0 * cost / m_data, variance_floor)) + k * math.log(m_data)
-            white = (_whiteness(np.asarray(resid).reshape(m_data // 3, 3), pairs_search)
-                     if not final and data is arrays_search else None)
-            if white is not None and white.white and round_over is not None:
+            searched = not final and data is arrays_search
+            white = _whiteness(np.asarray(resid).reshape(m_data // 3, 3), pairs_search) if searched else None
+            within = (float(np.mean(np.abs(np.asarray(resid, dtype=float).reshape(-1, 3)) <= rounding_search))
+                      if searched and rounding_search is not None else None)
+            if round_over is not None and ((white is not None and white.white)
+                                           or (within is not None and within >= ROUNDING_SHARE)):
                 round_over.set()  # as at the floor: no later candidate of the round can fit more than noise
-            cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0, why, white)
+            cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0, why, white,
+                             within)
             if final:
                 fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
                                    start=v_start)
@@ -999,6 +1019,10 @@ def fit(
                 def settled(c: Candidate) -> bool:
                     """Below the floor, or its residual is noise: more structure has nothing left to fit."""
                     if 2.0 * c.cost / arrays_search["observed"].size <= variance_floor:
+                        return True
+                    if c.within_rounding is not None and c.within_rounding >= ROUNDING_SHARE:
+                        say(f"{c.label:40s} reproduces {100 * c.within_rounding:.1f} % of the values to within "
+                            "their code values' rounding: the search stops")
                         return True
                     if c.whiteness is not None and c.whiteness.white:
                         say(f"{c.label:40s} residual is spatially white (neighbour correlation "
@@ -1227,6 +1251,7 @@ def fit(
 
     metrics, per_image = _metrics(samples, obs, pred)
     whiteness = _whiteness((pred - obs) * weights_all, pairs_all)
+    within_rounding = (float(np.mean(np.abs(pred - obs) <= quantum)) if np.any(quantum > 0) else None)
     wall = time.perf_counter() - t_start
     result = FitResult(
         material=material, structure=structure_of(values), candidate=best, candidates=candidates,
@@ -1235,7 +1260,7 @@ def fit(
         samples_used=len(samples), samples_dropped=samples.dropped.as_dict(), solver=solver,
         iterations=best.iterations, converged=best.converged, wall_time=wall, compile_time=_compile_time(compile_spans, t_start),
         history=history, warnings=warnings_out, predicted=pred, samples=samples,
-        whiteness=whiteness,
+        whiteness=whiteness, within_rounding=within_rounding,
     )
     material.fit = result.fit_section()
     return result

@@ -422,6 +422,13 @@ def test_png_8bit_srgb_decoded_converted_and_clipped_dropped(tmp_path):
         j, i = divmod(int(s.pixel[r]), W)
         expected = m @ colour.models.eotf_sRGB(img[j, i] / 255.0)
         assert np.allclose(s.observed[r], expected, rtol=1e-10, atol=1e-14)
+        # the code values' rounding (half a step), decoded there and carried by |M|: every value between
+        # the neighbouring half-codes lies within it
+        half = colour.models.eotf_sRGB((img[j, i] + 0.5) / 255.0) - colour.models.eotf_sRGB(img[j, i] / 255.0)
+        assert np.allclose(s.quantum[r], np.abs(m) @ half, rtol=1e-9)  # (the EOTF is convex: upwards is larger)
+        for step in (-0.5, 0.5):
+            assert np.all(np.abs(m @ colour.models.eotf_sRGB((img[j, i] + step) / 255.0) - s.observed[r])
+                          <= s.quantum[r] * (1 + 1e-9))
     # light colours are converted too (linear Rec.709 primaries)
     assert np.allclose(s.illuminance[:, 0], m @ np.array([1.0, 0.5, 0.25]), rtol=1e-12)
     assert s.meta.color_space == "srgb_texture"
@@ -440,6 +447,7 @@ def test_tiff_16bit_lin_rec709_and_clipping(tmp_path):
     assert s.dropped.clipped == 3 and len(s) == len(hand) - 3
     m = rgb_to_acescg_matrix("lin_rec709")
     assert np.allclose(s.observed, m @ np.array([40000, 65534, 40000]) / 65535.0, rtol=1e-12)
+    assert np.allclose(s.quantum, np.abs(m) @ np.full(3, 0.5 / 65535.0), rtol=1e-12)
 
 
 def test_jpeg_half_exr_and_hdr_are_read(tmp_path):
@@ -452,6 +460,7 @@ def test_jpeg_half_exr_and_hdr_are_read(tmp_path):
     img = np.full((H, W, 3), 7.5, np.float32)  # float images: large values are not clipped
     s = load_capture(make_capture(tmp_path / "h", desc, images={"images/000.exr": img}, fmt="half"))
     assert s.dropped.clipped == 0 and np.allclose(s.observed, 7.5)
+    assert not np.any(s.quantum)  # float values carry no code rounding
     desc = base_description(images=1, fmt_ext="hdr")
     s = load_capture(make_capture(tmp_path / "r", desc, fill=3.0))  # Radiance RGBE: 8-bit mantissas
     assert len(s) == len(hand_sphere_pixels()) and np.allclose(s.observed, 3.0, rtol=1e-2)
@@ -909,6 +918,15 @@ def test_from_arrays_and_dispatch(tmp_path, merl_file):
         Samples.from_arrays(wo * 2, wi, value)
     with pytest.raises(CaptureError, match="illuminance"):
         Samples.from_arrays(wo, wi, value, illuminance=-np.ones(20))
+    # a bound on the values' rounding: >= 0, per sample (and channel), carried to ACEScg by |M|
+    assert not np.any(s.quantum) and s.quantum.shape == (20, 3)
+    q = Samples.from_arrays(wo, wi, value, quantum=np.full(20, 1e-3), color_space="lin_rec709")
+    assert np.allclose(q.quantum, np.abs(rgb_to_acescg_matrix("lin_rec709")).sum(axis=1) * 1e-3)
+    assert np.array_equal(q.select(q.pixel < 5).quantum, q.quantum[:5])
+    with pytest.raises(CaptureError, match=r"quantum: expected quantum >= 0"):
+        Samples.from_arrays(wo, wi, value, quantum=-np.ones(20))
+    with pytest.raises(CaptureError, match=r"quantum: expected shape \(20, 3\)"):
+        Samples.from_arrays(wo, wi, value, quantum=np.ones((20, 2)))
     # dispatch
     write_table(tmp_path / "t.csv", wo, wi, value)
     assert load_samples(tmp_path / "t.csv").meta.source == "table"

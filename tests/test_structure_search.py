@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import openpbr_fit as opf
+from openpbr_fit._fit import ROUNDING_SHARE
 
 DATA = Path(__file__).resolve().parents[1] / "data_synthetic"
 LAYER_OF = {"coat_weight": "coat", "fuzz_weight": "fuzz", "thin_film_weight": "thin_film",
@@ -41,6 +42,14 @@ def test_search_picks_the_true_structure(name):
     labels = [c.label for c in r.candidates]
     assert r.candidate.label == true_structure(truth), labels
     assert r.metrics["relative_rmse"] <= NOISY.get(name, 2e-4)
+    if name in NOISY:
+        # the dielectric base fits to the noise (noisy) or to the 8-bit rounding (srgb_png): no layer is tried
+        assert sorted(labels) == ["dielectric+anisotropic", "metal+anisotropic"], labels
+        base = next(c for c in r.candidates if c.base == "dielectric")
+        if name == "srgb_png":
+            assert base.within_rounding >= ROUNDING_SHARE
+        else:
+            assert base.whiteness.white and base.within_rounding is None  # (an EXR: no rounding bound)
     # a layer the search tried and removed leaves no fitted inputs behind: they are disabled, not free
     assert not set(r.free) & set(r.disabled), set(r.free) & set(r.disabled)
     assert not set(r.std_errors) & set(r.disabled)
