@@ -67,8 +67,11 @@ def test_result_reports_what_the_contract_asks(plastic_fit, tmp_path):
     sec = r.fit_section()
     for key in ("solver", "free", "frozen", "disabled", "iterations", "wall_time_s", "compile_time_s", "metrics",
                 "per_image", "samples_used", "samples_dropped", "std_errors", "strongest_correlations",
-                "candidates", "undetermined"):
+                "candidates", "undetermined", "residual_whiteness"):
         assert key in sec, key
+    # the capture's pixels have neighbours: the final residual's noise test covers every sample's pairs
+    assert sec["residual_whiteness"]["pairs"] == r.whiteness.pairs > len(r.samples)
+    assert "within_rounding" not in sec  # an EXR capture: its values carry no code rounding
     assert len(sec["per_image"]) == 8 and all(row["relative_rmse"] < 1e-3 for row in sec["per_image"])
     assert sec["samples_used"] == r.samples_used > 0 and sec["samples_dropped"]["miss"] > 0
     # transmission cannot be seen in reflection: reported, not invented
