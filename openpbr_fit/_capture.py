@@ -722,13 +722,13 @@ def _existing(path: Path, json_path: Path, key: str, what: str) -> Path:
 
 
 def _read_image(path: Path, key: str, width: int, height: int, *, channels: str = "rgb"):
-    """Read an image with OpenImageIO. Returns (values float64 (H, W, C), clipped bool (H, W)).
+    """Read an image with OpenImageIO. Returns (values float64 (H, W, C), clipped bool (H, W), half_step).
 
     channels "rgb": 1 channel is replicated, >= 3 channels use the first three, 2 is an error.
     channels "one": exactly one channel. channels "xyz": at least 3, first three.
     Integer images are scaled to [0, 1]; ``clipped`` marks pixels at the maximum code value of an
-    8/16-bit image in any used channel.  Returns (values, clipped, half_step): half a code step on that
-    [0, 1] scale (0 for a float image).
+    8/16-bit image in any used channel; ``half_step`` is half a code step on that [0, 1] scale (0 for a
+    float image).
     """
     import OpenImageIO as oiio
 

@@ -121,23 +121,30 @@ determine (e.g. a base lobe under a coat of the same IOR) have Jacobian columns 
 noise; scaled by their own tiny diagonal, the steps along them were large and every step was rejected
 (unfloored, the coated capture's refine stopped at 7e-5 relative RMSE; with this floor it reaches 3e-6;
 floored so in the search too, at 1e-6, the thin-film capture's search chose a wrong structure)."""
+# The search's noise test (:func:`_whiteness`, :meth:`Whiteness.white`).  A structure whose residual is shown
+# to be spatially white ends its layer round and the search, as a fit below the floor does.  A layer changes
+# the prediction smoothly across the pixels of a smooth surface, so whatever it could still fit is correlated
+# between neighbouring pixels; measurement noise is not.  If the residual r = n + s is noise n plus a smooth
+# misfit s, its neighbour correlation is about var(s) / var(r): the largest share of the cost that any layer
+# could remove.  So the test asks that this share be shown below LAYER_MIN_GAIN, the least gain for which a
+# layer is kept: correlation + WHITE_Z standard errors <= WHITE_CORRELATION, over at least WHITE_MIN_PAIRS
+# neighbour pairs.  The search's subset has too few pairs to show that (its error is about 0.013 at 6000
+# samples), so the test runs over up to NOISE_TEST_SAMPLES samples of every chunk, with the search's own
+# compiled solve (one evaluation per chunk; the refine then reuses those normal equations).  It runs only for
+# a candidate whose subset residual does not contradict it and that would be kept over its parent.  The
+# largest residuals must also not be isolated: their squares at most WHITE_ISOLATION times their
+# neighbours'.  That keeps a misfit confined to single pixels (a highlight narrower than a pixel, which no
+# neighbour sees) from passing as noise.  Gaussian noise gives 4-7 (its top 1 % against average neighbours),
+# noise whose level varies across the image less (2.2 on a noisy copper capture), and 20 spikes of 100 times
+# the noise among 7000 samples 60-80.  On 1 % noise the right structure's residual measured |z| < 2.5 over
+# every sample, and every structure without a layer the data need z > 50 (coat, fuzz, thin film,
+# anisotropy).  Noise-free, even the right structure's float32 residual is correlated, and the floor decides
+# there.  Data without images (MERL, tables) have no neighbours, so the test does not apply.
 WHITE_Z = 3.0
-WHITE_CORRELATION = 0.1
+WHITE_CORRELATION = LAYER_MIN_GAIN
 WHITE_ISOLATION = 15.0
 WHITE_MIN_PAIRS = 200
-"""The search's noise test (:func:`_whiteness`): a structure whose residual on the search's samples is
-spatially white ends the search, as a fit below the floor does -- the residual correlation between
-samples of neighbouring pixels of one image is at most WHITE_CORRELATION and at most WHITE_Z standard
-errors above 0, over at least WHITE_MIN_PAIRS pairs, and the largest residuals are not isolated: their
-squares are at most WHITE_ISOLATION times their neighbours'.  A layer changes the prediction smoothly
-across the pixels of a smooth surface, so whatever it could still fit is correlated between neighbours;
-measurement noise is not.  On 1 % noise the right structure's residual measured z within ±1.5, every
-structure without a layer the data need z > 50 (coat, fuzz, thin film, anisotropy; noise-free, even the
-right structure's float32 residual is correlated, and the floor decides there).  The isolation test keeps
-a misfit confined to single pixels (a highlight narrower than a pixel, which no neighbour sees) from
-passing as noise: Gaussian noise gives 4-7 (its top 1 % against average neighbours), noise whose level
-varies across the image less (2.2 on a noisy copper capture), 20 spikes of 100 times the noise among 7000
-samples 60-80.  Data without images (MERL, tables) have no neighbours: the test does not apply."""
+NOISE_TEST_SAMPLES = 60000
 SCREEN_STEPS = 8
 """Multi-start: every start runs this many LM steps; the best quarter of them (at least two) runs
 twice as many more, and only the lowest-cost one goes on to convergence (successive halving)."""
@@ -245,13 +252,18 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
 
 
 def _summed_normal_equations(problems: Sequence[_Problem], u, solver: str, max_steps: int, rtol: float,
-                             atol: float):
+                             atol: float, residuals: bool = False):
     """(½‖r‖², JᵀJ, Jᵀr) at u summed over ``problems`` (chunks of one shape), each from ``_run`` with a
-    budget of one step: the same executable as the search's solve of that shape (``lm``)."""
+    budget of one step: the same executable as the search's solve of that shape (``lm``).  ``residuals``:
+    also the list of every chunk's residuals (size, 3); otherwise they are dropped as they come."""
     one, lam0 = device_array(1, np.int32), device_array(1e-3, u.dtype)
-    outs = [_run(p, u, one, lam0, solver, max_steps, rtol, atol) for p in problems]  # all dispatched, then read
-    return (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4], dtype=float) for o in outs], axis=0),
-            np.sum([np.asarray(o[6], dtype=float) for o in outs], axis=0))
+    outs = [_run(p, u, one, lam0, solver, max_steps, rtol, atol)[:8 if residuals else 7]
+            for p in problems]  # all dispatched, then read
+    summed = (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4], dtype=float) for o in outs], axis=0),
+              np.sum([np.asarray(o[6], dtype=float) for o in outs], axis=0))
+    if not residuals:
+        return summed
+    return summed + ([np.asarray(o[7], dtype=float).reshape(-1, 3) for o in outs],)
 
 
 def _stop_reason(result) -> str:
@@ -404,9 +416,20 @@ def _neighbour_pairs(samples: Samples, sel: np.ndarray) -> Optional[np.ndarray]:
 
 
 ROUNDING_SHARE = 0.99
-"""A structure that reproduces at least this share of the search's observed values to within their image's
-rounding (``Samples.quantum``: half a code step of an 8/16-bit image, decoded) ends the search, as the
-floor does: an integer image cannot tell it from a better fit.  Float data have no such bound."""
+"""A structure that reproduces at least this share of the observed values to within their image's rounding
+(``Samples.quantum``: half a code step of an 8/16-bit image, decoded), and whose residual beyond the rounding
+holds at most LAYER_MIN_GAIN of its squares, ends its round and the search, as the floor does: what is left
+for a layer to fit is less than the least gain for which a layer is kept.  Judged, like the noise test,
+over up to NOISE_TEST_SAMPLES samples, for a candidate whose subset does not contradict it.  Float data
+have no such bound."""
+
+
+def _rounding(residual: np.ndarray, bound: np.ndarray) -> Tuple[float, float]:
+    """(share of the residuals within their rounding bound, share of the squares beyond it)."""
+    r = np.abs(np.asarray(residual, dtype=float))
+    total = float(np.sum(r * r))
+    beyond = float(np.sum(np.maximum(r - bound, 0.0) ** 2))
+    return float(np.mean(r <= bound)), (beyond / total if total > 0 else 0.0)
 
 SEARCH_PAIRS = 1000
 """The search's subset holds at least this many neighbour pairs for the noise test (where the data have them)."""
@@ -433,23 +456,35 @@ def _search_subset(n: int, pairs: Optional[np.ndarray]) -> np.ndarray:
 @dataclass(frozen=True)
 class Whiteness:
     """How much a residual looks like noise: ``correlation`` between the residuals of neighbouring pixels
-    (per channel, pooled; 0 for white noise, near 1 for a smooth misfit), its ``z`` (correlation over its
-    standard error), ``isolation`` (the largest 1 % of the squared residuals over their neighbours', summed;
+    (per channel, pooled; 0 for white noise, near 1 for a smooth misfit), its standard ``error``,
+    ``isolation`` (the largest 1 % of the squared residuals over their neighbours', summed;
     about 5 for noise, large for a misfit in single pixels) and the number of neighbour ``pairs``."""
 
     correlation: float
-    z: float
+    error: float
     isolation: float
     pairs: int
 
     @property
+    def z(self) -> float:
+        """The correlation over its standard error."""
+        return self.correlation / self.error if self.error > 0 else (math.inf if self.correlation > 0 else 0.0)
+
+    @property
     def white(self) -> bool:
-        """The search's noise test (see :data:`WHITE_Z`)."""
-        return (self.pairs >= WHITE_MIN_PAIRS and self.correlation <= WHITE_CORRELATION and self.z <= WHITE_Z
+        """The search's noise test (see the notes above WHITE_Z): the correlation is shown to be below
+        WHITE_CORRELATION (at WHITE_Z standard errors), and the largest residuals are not isolated."""
+        return (self.pairs >= WHITE_MIN_PAIRS and self.correlation + WHITE_Z * self.error <= WHITE_CORRELATION
                 and self.isolation <= WHITE_ISOLATION)
 
+    @property
+    def plausible(self) -> bool:
+        """Not contradicted: the correlation is not shown to be above WHITE_CORRELATION (the subset's
+        screen before the test over more samples)."""
+        return self.correlation - WHITE_Z * self.error <= WHITE_CORRELATION and self.isolation <= WHITE_ISOLATION
+
     def as_dict(self) -> Dict[str, Any]:
-        return {"neighbour_correlation": round(self.correlation, 4), "z": round(self.z, 2),
+        return {"neighbour_correlation": round(self.correlation, 4), "error": round(self.error, 5),
                 "isolation": round(self.isolation, 2), "pairs": self.pairs}
 
 
@@ -474,7 +509,6 @@ def _whiteness(residual, pairs: Optional[np.ndarray]) -> Optional[Whiteness]:
         return None
     rho = float(a.sum()) / total
     se = float(np.std(a - rho * b)) / float(b.mean()) / math.sqrt(a.size)
-    z = rho / se if se > 0 else (math.inf if rho > 0 else 0.0)
     # isolation of the largest residuals: over the top 1 % of the samples that have a neighbour (by their squared
     # residual summed over channels), the sum of their squares over the sum of their neighbours' mean squares
     q = np.sum(r * r, axis=1)
@@ -484,7 +518,7 @@ def _whiteness(residual, pairs: Optional[np.ndarray]) -> Optional[Whiteness]:
     paired = np.nonzero(count > 0)[0]
     top = paired[np.argsort(q[paired])[::-1][:max(1, len(paired) // 100)]]
     isolation = float(q[top].sum() / max(float(near[top].sum()), 1e-300))
-    return Whiteness(rho, z, isolation, int(len(pairs)))
+    return Whiteness(rho, se, isolation, int(len(pairs)))
 
 
 # ------------------------------------------------------------------------------------------ result
@@ -502,10 +536,15 @@ class Candidate:
     stop_reason: str = ""
     """Why the solver stopped unconverged, where it says (stock optimistix solvers), else ''."""
     whiteness: Optional[Whiteness] = None
-    """Its residual's noise test on the search's samples (None where the samples have no neighbours)."""
+    """Its residual's noise test: over the noise test's samples where that ran, else on the search's subset
+    (None where the samples have no neighbours)."""
     within_rounding: Optional[float] = None
-    """The share of the search's observed values it reproduces to within their code values' rounding
-    (None for float data)."""
+    """The share of the observed values it reproduces to within their code values' rounding (None for
+    float data)."""
+    rounding_excess: Optional[float] = None
+    """The share of its residual's squares beyond the rounding (None for float data)."""
+    ends_search: bool = False
+    """It passed the noise test or the rounding test over NOISE_TEST_SAMPLES (see the notes above WHITE_Z)."""
 
     @property
     def label(self) -> str:
@@ -574,18 +613,21 @@ class FitResult:
                 dict({"structure": c.label, "cost": c.cost, "free_parameters": c.k, "bic": c.bic,
                       "converged": c.converged, "iterations": c.iterations, "seconds": round(c.seconds, 3)},
                      **({"residual_whiteness": c.whiteness.as_dict()} if c.whiteness is not None else {}),
-                     **({"within_rounding": round(c.within_rounding, 5)} if c.within_rounding is not None else {}))
+                     **({"within_rounding": round(c.within_rounding, 5), "rounding_excess": round(c.rounding_excess, 5)}
+                        if c.within_rounding is not None else {}),
+                     ends_search=c.ends_search)
                 for c in self.candidates
             ],
             "criterion": f"BIC = m log(max(2 cost / m, max(16 eps, {SIGNIFICANCE})^2)) + k log m, layer kept "
                          f"when BIC falls by > {BIC_MARGIN}; search on <= {SEARCH_SAMPLES} samples (multi-starts "
                          f"screened by {SCREEN_STEPS}-step lm runs), refined on all unless the search's fit is "
                          f"already at the dtype's rounding level or reproduces every sample to {REFINE_BELOW:g}; "
-                         f"the search also ends at a structure whose residual is spatially white: neighbour "
-                         f"correlation <= {WHITE_CORRELATION} and <= {WHITE_Z} standard errors above 0 (>= "
-                         f"{WHITE_MIN_PAIRS} pairs), the top 1 % of squared residuals <= {WHITE_ISOLATION} "
-                         f"times their neighbours', or that reproduces >= {ROUNDING_SHARE:.0%} of an integer "
-                         f"image's values to within their rounding",
+                         f"the search also ends at a structure kept over its parent whose residual, over up to "
+                         f"{NOISE_TEST_SAMPLES} samples, is spatially white (neighbour correlation + {WHITE_Z} "
+                         f"standard errors <= {WHITE_CORRELATION}, >= {WHITE_MIN_PAIRS} pairs, the top 1 % of "
+                         f"squared residuals <= {WHITE_ISOLATION} times their neighbours') or reproduces >= "
+                         f"{ROUNDING_SHARE:.0%} of an integer image's values to within their rounding with <= "
+                         f"{WHITE_CORRELATION} of its squares beyond it",
             "residual": "relative: (pred - obs) / (|obs| + 0.01 mean|obs_c| + 1e-6)",
             **({"residual_whiteness": self.whiteness.as_dict()} if self.whiteness is not None else {}),
             **({"within_rounding": round(self.within_rounding, 5)} if self.within_rounding is not None else {}),
@@ -602,8 +644,10 @@ class FitResult:
         ]
         if self.whiteness is not None:
             w = self.whiteness
-            lines.append(f"  residual neighbour correlation {w.correlation:.3f} (z {w.z:.1f}): "
-                         + ("white, like noise" if w.white else "not white: a misfit the fit leaves"))
+            verdict = ("white: what is left is noise" if w.white else
+                       "below the significance floor" if m["relative_rmse"] <= SIGNIFICANCE else
+                       "correlated between neighbours: a smooth misfit is left")
+            lines.append(f"  residual neighbour correlation {w.correlation:.4f} ± {w.error:.4f}: {verdict}")
         for k in self.free:
             v = self.material.parameters[k]
             se = self.std_errors.get(k)
@@ -803,6 +847,23 @@ def fit(
         # every sample in chunks of the search's shape: the refine, the predictions and the curvature
         # below reuse the search's compiled functions (see _Chunks); only one chunk's Jacobian at a time
         chunks = _Chunks({k: np.asarray(a) for k, a in columns.items()}, len(subset), host)
+        # the noise and rounding tests' samples: every chunk's, up to NOISE_TEST_SAMPLES (see WHITE_Z)
+        n_test = min(len(chunks.starts), max(1, NOISE_TEST_SAMPLES // chunks.size))
+        full_test = n_test == len(chunks.starts)
+        test_sel = everything if full_test else np.arange(n_test * chunks.size)
+        pairs_test = pairs_all if full_test or pairs_all is None else _neighbour_pairs(samples, test_sel)
+        rounding_test = (quantum * weights_all)[test_sel] if rounding_search is not None else None
+
+        def noise_test(part: Partition, structure: Structure, u):
+            """(Whiteness, share within the rounding, share of the squares beyond it, and the normal equations
+            over every sample or None) of the residual at u over the tests' samples: one evaluation per chunk
+            by the search's own compiled solve."""
+            problems = chunks.problems(part, structure)[:n_test]
+            cost, jtj, jtr, rs = _summed_normal_equations(problems, u, "lm", max_steps, tol_r, tol_a, residuals=True)
+            r = chunks.join(rs) if full_test else np.concatenate(rs)
+            white = _whiteness(r, pairs_test)
+            within, excess = _rounding(r, rounding_test) if rounding_test is not None else (None, None)
+            return white, within, excess, ((cost, jtj, jtr) if full_test else None)
         variance_floor = max(16.0 * float(jnp.finfo(jdt).eps), SIGNIFICANCE) ** 2
         tol_r = rtol if rtol is not None else (1e-5 if dtype == "float32" else 1e-9)
         tol_a = atol if atol is not None else (1e-6 if dtype == "float32" else 1e-10)
@@ -835,9 +896,9 @@ def fit(
 
         def fit_candidate(base: str, layers: Tuple[str, ...], warm: Mapping[str, Any], starts: Sequence[Dict],
                           from_data: bool = False, data=None, final: bool = False, u_start=None,
-                          round_over: Optional[_Seat] = None):
+                          round_over: Optional[_Seat] = None, parent: Optional[Candidate] = None):
             """One candidate structure; ``round_over``: its seat in its layer round (None for the bases and
-            the final refine; see :class:`_Round`)."""
+            the final refine; see :class:`_Round`); ``parent``: the structure it extends (a round's candidate)."""
             data = arrays_search if data is None else data
             m_data = int(np.prod(data["observed"].shape))
             key = (base, tuple(sorted(layers)))
@@ -869,6 +930,7 @@ def fit(
             screener = "lm" if screen else solver
             label = "+".join((base,) + tuple(layers)) + (" (all samples)" if final else "")
             cancelled = (lambda: False) if final or round_over is None else round_over.is_set
+            normal_all = None  # the normal equations at u over every sample, when the noise test computed them
 
             def floor_watch(c: float) -> None:
                 # below the floor no other candidate of this round can beat this one by the margin; a solve
@@ -929,14 +991,25 @@ def fit(
             # fits rounding noise and must not buy a layer
             bic = m_data * math.log(max(2.0 * cost / m_data, variance_floor)) + k * math.log(m_data)
             searched = not final and data is arrays_search
-            white = _whiteness(np.asarray(resid).reshape(m_data // 3, 3), pairs_search) if searched else None
-            within = (float(np.mean(np.abs(np.asarray(resid, dtype=float).reshape(-1, 3)) <= rounding_search))
-                      if searched and rounding_search is not None else None)
-            if round_over is not None and ((white is not None and white.white)
-                                           or (within is not None and within >= ROUNDING_SHARE)):
-                round_over.set()  # as at the floor: no later candidate of the round can fit more than noise
+            r_search = np.asarray(resid, dtype=float).reshape(-1, 3) if searched else None
+            white = _whiteness(r_search, pairs_search) if searched else None
+            within, excess = (_rounding(r_search, rounding_search) if searched and rounding_search is not None
+                              else (None, None))
+            ends = False
+            # the noise and rounding tests over more samples, for a candidate that the subset does not
+            # contradict and that would be kept over its parent (a layer round's candidates; see WHITE_Z)
+            kept = parent is None or (cost < parent.cost * (1.0 - LAYER_MIN_GAIN) and bic < parent.bic - BIC_MARGIN)
+            if searched and kept and (solver == "lm" or screen) and not cancelled() and (
+                    (white is not None and white.plausible) or (within is not None and within >= ROUNDING_SHARE - 0.01)):
+                white_t, within_t, excess_t, normal_all = noise_test(part, s, u)
+                white = white_t if white_t is not None else white
+                within, excess = (within_t, excess_t) if within_t is not None else (within, excess)
+                ends = bool((white_t is not None and white_t.white)
+                            or (within_t is not None and within_t >= ROUNDING_SHARE and excess_t <= LAYER_MIN_GAIN))
+            if ends and round_over is not None:
+                round_over.set()  # as at the floor: no later candidate of the round can gain a layer's worth
             cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0, why, white,
-                             within)
+                             within, excess, ends)
             if final:
                 fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
                                    start=v_start)
@@ -948,7 +1021,7 @@ def fit(
                     return None
                 seen[key] = cand
                 fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
-                                   start=v_start)
+                                   start=v_start, normal_at_u=normal_all if ends else None)
                 history.append((time.perf_counter() - t_start, cost, cand.label))
             say(f"{cand.label:40s} cost {cost:.4g}  BIC {bic:.1f}  {steps} steps  {cand.seconds:.1f} s")
             return cand
@@ -1017,16 +1090,16 @@ def fit(
                 parents = [c for c in parents if c.cost <= BASE_RATIO * parents[0].cost or c is parents[0]]
 
                 def settled(c: Candidate) -> bool:
-                    """Below the floor, or its residual is noise: more structure has nothing left to fit."""
+                    """Below the floor, or fitted to the noise or the rounding: no layer has enough left to fit."""
                     if 2.0 * c.cost / arrays_search["observed"].size <= variance_floor:
                         return True
-                    if c.within_rounding is not None and c.within_rounding >= ROUNDING_SHARE:
-                        say(f"{c.label:40s} reproduces {100 * c.within_rounding:.1f} % of the values to within "
-                            "their code values' rounding: the search stops")
-                        return True
-                    if c.whiteness is not None and c.whiteness.white:
-                        say(f"{c.label:40s} residual is spatially white (neighbour correlation "
-                            f"{c.whiteness.correlation:.3f}, z {c.whiteness.z:.1f}): the search stops")
+                    if c.ends_search:
+                        w = c.whiteness
+                        say(f"{c.label:40s} " + (
+                            f"residual is spatially white (neighbour correlation {w.correlation:.4f} ± "
+                            f"{w.error:.4f}, {w.pairs} pairs)" if w is not None and w.white else
+                            f"reproduces {100 * c.within_rounding:.1f} % of the values to within their code "
+                            "values' rounding") + ": the search stops")
                         return True
                     return False
 
@@ -1038,7 +1111,8 @@ def fit(
                                  if layer not in parent.layers and (layer != "emission" or emitting)]
                     rnd = _Round(len(jobs))
                     futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
-                                           _layer_starts(job[1]) if multistart else [{}], round_over=rnd.seat(j))
+                                           _layer_starts(job[1]) if multistart else [{}], round_over=rnd.seat(j),
+                                           parent=job[0])
                                for j, job in enumerate(jobs)]
                     trials = _gather_round(futures, rnd)
                     trials = [c for c in trials if c is not None]  # None: skipped once the round was over
@@ -1088,7 +1162,7 @@ def fit(
         at_u = None
         if refined:  # ... or unless its values already fit every sample to REFINE_BELOW (noise-free data)
             if solver == "lm":  # the normal equations at u over all samples: also the refine's first step
-                at_u = normal_of(key)(fitted[key]["u"])
+                at_u = fitted[key].get("normal_at_u") or normal_of(key)(fitted[key]["u"])
                 cost_all = at_u[0]
             else:
                 ready.result()  # the prediction is being built beside: not a second build of it here
@@ -1364,7 +1438,9 @@ def _gather_round(futures, rnd: _Round, poll: float = 0.05) -> list:
         first = rnd.first()
         keep = futures if first is None else futures[:first + 1]
         if all(fut.done() for fut in keep):
-            break
+            if rnd.first() == first:  # (one may have reached the floor since ``first`` was read)
+                break
+            continue
         wait([fut for fut in keep if not fut.done()], timeout=poll, return_when=FIRST_COMPLETED)
     for fut in futures[len(keep):]:
         fut.cancel()

@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 
 import openpbr_fit as opf
-from openpbr_fit._fit import ROUNDING_SHARE
+from openpbr_fit._fit import LAYER_MIN_GAIN, ROUNDING_SHARE
+
+
+def _fit_module():
+    from openpbr_fit import _fit
+
+    return _fit
 
 DATA = Path(__file__).resolve().parents[1] / "data_synthetic"
 LAYER_OF = {"coat_weight": "coat", "fuzz_weight": "fuzz", "thin_film_weight": "thin_film",
@@ -46,8 +52,9 @@ def test_search_picks_the_true_structure(name):
         # the dielectric base fits to the noise (noisy) or to the 8-bit rounding (srgb_png): no layer is tried
         assert sorted(labels) == ["dielectric+anisotropic", "metal+anisotropic"], labels
         base = next(c for c in r.candidates if c.base == "dielectric")
+        assert base.ends_search
         if name == "srgb_png":
-            assert base.within_rounding >= ROUNDING_SHARE
+            assert base.within_rounding >= ROUNDING_SHARE and base.rounding_excess <= LAYER_MIN_GAIN
         else:
             assert base.whiteness.white and base.within_rounding is None  # (an EXR: no rounding bound)
     # a layer the search tried and removed leaves no fitted inputs behind: they are disabled, not free
@@ -101,7 +108,7 @@ def Samples_without_images(s):
 def test_whiteness_tells_noise_from_a_smooth_misfit():
     from openpbr_fit._fit import _neighbour_pairs, _whiteness
 
-    w, h = 48, 48
+    w, h = 96, 96  # 55000 pairs: about the 64x64x12 captures' (the test runs over every sample)
     s = _grid_samples(w, h, 3)
     everything = np.arange(len(s))
     pairs = _neighbour_pairs(s, everything)
@@ -112,9 +119,13 @@ def test_whiteness_tells_noise_from_a_smooth_misfit():
     assert _whiteness(0.01 * noise, pairs).white
     # noise whose level varies tenfold across the image is still noise
     assert _whiteness(0.01 * noise * (1 + 9 * x)[:, None], pairs).white
-    # a smooth misfit of a seventh of the noise's RMS (2 % of its variance) is not
-    mixed = _whiteness(0.01 * noise + 0.0033 * smooth, pairs)
-    assert not mixed.white and mixed.z > 3 and mixed.correlation < 0.1
+    # a smooth misfit worth 2 % of the residual's variance (what a layer must gain to be kept) is not, nor
+    # can the search's subset of 6000 samples show that noise alone is white: it only does not contradict it
+    mixed = _whiteness(0.01 * noise + 0.0025 * smooth, pairs)
+    assert not mixed.white and mixed.z > 3 and 0.01 < mixed.correlation < 0.05
+    sub = np.sort(rng.choice(len(s), 6000, replace=False))
+    few = _whiteness(0.01 * noise[sub], _neighbour_pairs(s, sub))
+    assert few.plausible and not few.white and 1000 < few.pairs < 3000
     assert not _whiteness(smooth, pairs).white and _whiteness(smooth, pairs).correlation > 0.9
     # a misfit confined to single pixels (a highlight narrower than a pixel) correlates with no
     # neighbour, but stands out from its neighbours as noise does not
@@ -124,8 +135,7 @@ def test_whiteness_tells_noise_from_a_smooth_misfit():
     assert abs(spiky.correlation) < 0.05 and spiky.isolation > 4 * _whiteness(noise, pairs).isolation
     assert not spiky.white
     # too few pairs decide nothing; no pairs or a zero residual give no test at all
-    few = _neighbour_pairs(s, everything[:40])
-    assert not _whiteness(0.01 * noise[:40], few).white
+    assert not _whiteness(0.01 * noise[:40], _neighbour_pairs(s, everything[:40])).white
     assert _whiteness(noise, None) is None and _whiteness(np.zeros_like(noise), pairs) is None
 
 
@@ -167,10 +177,23 @@ def test_noisy_metal_gains_no_layer(noisy_copper, monkeypatch):
     assert any("+thin_film" in l for l in labels)  # the layers were tried, and refused
 
 
-def test_noisy_metal_ends_the_search_at_the_noise(noisy_copper):
+@pytest.fixture(scope="module")
+def noisy_rough_copper(tmp_path_factory):
+    """The copper example at roughness 0.15 (as data_synthetic/metal) with 1 % noise."""
+    examples = Path(__file__).parent / "data" / "openpbr_spec" / "examples"
+    copper = opf.Material.load(examples / "open_pbr_copper.mtlx")
+    rough = opf.Material({**copper.parameters, "specular_roughness": 0.15})
+    return opf.write_capture(tmp_path_factory.mktemp("noisy") / "rough_copper", rough, DATA / "metal", noise=0.01,
+                             seed=1)
+
+
+def test_noisy_metal_ends_the_search_at_the_noise(noisy_rough_copper):
     """The bare metal's residual is white noise: the search ends there, without a layer round, and the
-    result says that its residual is noise."""
-    r = opf.fit(noisy_copper)
+    result says that its residual is noise.  (On the example's own copper, roughness 0.02, the noise sits in
+    the few pixels of a narrow highlight: the correlation's error over every sample is 0.012 and the test
+    cannot show the residual white, so the search goes on to the layers, as test_noisy_metal_gains_no_layer
+    checks.)"""
+    r = opf.fit(noisy_rough_copper)
     labels = sorted(c.label for c in r.candidates)
     assert r.candidate.label == "metal"
     assert labels == ["dielectric+anisotropic", "metal+anisotropic"], labels
@@ -183,7 +206,9 @@ def test_noisy_metal_ends_the_search_at_the_noise(noisy_copper):
     assert not dielectric.whiteness.white and dielectric.whiteness.z > 10
     sec = r.fit_section()
     assert sec["residual_whiteness"]["neighbour_correlation"] == pytest.approx(r.whiteness.correlation, abs=1e-4)
-    assert r.whiteness.white and r.whiteness.pairs > metal.whiteness.pairs  # every sample's neighbours
+    assert metal.ends_search and not dielectric.ends_search
+    # the test ran over every sample of the capture (not only the search's subset), as does the final one
+    assert r.whiteness.white and r.whiteness.pairs == metal.whiteness.pairs > 10 * _fit_module().SEARCH_PAIRS
     assert all("residual_whiteness" in c for c in sec["candidates"])
     assert "white" in repr(r)
 
