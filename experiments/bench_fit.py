@@ -10,7 +10,10 @@ with one cache shared by all of them (a user fitting one capture after another):
 functions do not depend on a capture's size, so a capture whose structures an earlier one compiled
 runs warm.  The table gives the
 chosen structure against the true one (from ground_truth.json), the relative RMSE of the fitted
-images, the wall and compile times.  Writes experiments/results/bench_fit.md and the README section
+images, the wall and compile times.  A second table does the same (cold and warm) for noisy variants of
+the captures with a metal base or a layer: each rendered again from its ground_truth.json in its own
+scene with 1 % multiplicative noise (``write_capture(..., noise=0.01, seed=1)``), where the search ends
+at the noise instead of the floor.  Writes experiments/results/bench_fit.md and the README section
 `fit-timing`.
 """
 
@@ -54,6 +57,18 @@ def run(folder: Path, cache: Path, out: Path) -> dict:
             "rel_rmse": fit["metrics"]["relative_rmse"], "rc": proc.returncode}
 
 
+NOISE = 0.01
+NOISY_VARIANTS = ("anisotropic_metal", "coated", "emissive", "fuzzy_fabric", "metal", "thin_film")
+
+
+def noisy_variant(folder: Path, out: Path) -> Path:
+    """The capture at ``folder`` rendered again from its ground truth, in its scene, with 1 % noise."""
+    import openpbr_fit as opf
+
+    material = opf.Material.load(folder / "ground_truth.json")
+    return opf.write_capture(out, material, folder, noise=NOISE, seed=1)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(ROOT / "data_synthetic"))
@@ -92,8 +107,23 @@ def main(argv=None):
             rows.append(f"| {name} | {truth} | {cold['structure']}{ok} | {cold['rel_rmse']:.2e} | "
                         f"{cold['wall']:.1f} s ({cold['compile']:.1f} s) | {warm_text} | {sh_text} |")
             print(rows[-1], flush=True)
+        noisy_rows = ["| capture, 1 % noise | true structure | chosen | relative RMSE | cold wall (compile) | "
+                      "warm wall |", "|---|---|---|---|---|---|"]
+        for name in [n for n in NOISY_VARIANTS if n in names] if not args.quick else ():
+            folder = noisy_variant(Path(args.data) / name, Path(tmp) / "noisy" / name)
+            truth = true_structure(json.loads((Path(args.data) / name / "ground_truth.json").read_text()))
+            cache = Path(tmp) / f"noisy_{name}"
+            cold = run(folder, cache, Path(tmp) / f"noisy_{name}.json")
+            warm = run(folder, cache, Path(tmp) / f"noisy_{name}.json")
+            ok = "" if cold["structure"] == truth else " (differs)"
+            noisy_rows.append(f"| {name} | {truth} | {cold['structure']}{ok} | {cold['rel_rmse']:.2e} | "
+                              f"{cold['wall']:.1f} s ({cold['compile']:.1f} s) | {warm['wall']:.1f} s |")
+            print(noisy_rows[-1], flush=True)
     text = (f"{os.cpu_count()} CPU cores; `openpbr-fit fit FOLDER` with default settings, each run a fresh process.\n\n"
             + "\n".join(rows))
+    if len(noisy_rows) > 2:
+        text += ("\n\nThe same captures with 1 % noise, rendered again from their ground truth by this script:\n\n"
+                 + "\n".join(noisy_rows))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / ("bench_fit_quick.md" if args.quick else "bench_fit.md")).write_text(text + "\n")
