@@ -431,8 +431,10 @@ def _rounding(residual: np.ndarray, bound: np.ndarray) -> Tuple[float, float]:
     beyond = float(np.sum(np.maximum(r - bound, 0.0) ** 2))
     return float(np.mean(r <= bound)), (beyond / total if total > 0 else 0.0)
 
+
 SEARCH_PAIRS = 1000
-"""The search's subset holds at least this many neighbour pairs for the noise test (where the data have them)."""
+"""The search's subset holds at least this many neighbour pairs for the noise test's screen (where the data
+have them)."""
 
 
 def _search_subset(n: int, pairs: Optional[np.ndarray]) -> np.ndarray:
@@ -843,7 +845,8 @@ def fit(
         arrays_search = arrays_of(subset)
         pairs_search = _neighbour_pairs(samples, subset)
         quantum = np.asarray(samples.quantum, dtype=float)
-        rounding_search = (quantum * weights_all)[subset] if np.any(quantum > 0) else None  # as residuals
+        rounding_all = quantum * weights_all if np.any(quantum > 0) else None  # the bound, as residuals are
+        rounding_search = rounding_all[subset] if rounding_all is not None else None
         # every sample in chunks of the search's shape: the refine, the predictions and the curvature
         # below reuse the search's compiled functions (see _Chunks); only one chunk's Jacobian at a time
         chunks = _Chunks({k: np.asarray(a) for k, a in columns.items()}, len(subset), host)
@@ -852,7 +855,7 @@ def fit(
         full_test = n_test == len(chunks.starts)
         test_sel = everything if full_test else np.arange(n_test * chunks.size)
         pairs_test = pairs_all if full_test or pairs_all is None else _neighbour_pairs(samples, test_sel)
-        rounding_test = (quantum * weights_all)[test_sel] if rounding_search is not None else None
+        rounding_test = rounding_all[test_sel] if rounding_all is not None else None
 
         def noise_test(part: Partition, structure: Structure, u):
             """(Whiteness, share within the rounding, share of the squares beyond it, and the normal equations
@@ -1001,7 +1004,9 @@ def fit(
             kept = parent is None or (cost < parent.cost * (1.0 - LAYER_MIN_GAIN) and bic < parent.bic - BIC_MARGIN)
             if searched and kept and (solver == "lm" or screen) and not cancelled() and (
                     (white is not None and white.plausible) or (within is not None and within >= ROUNDING_SHARE - 0.01)):
-                white_t, within_t, excess_t, normal_all = noise_test(part, s, u)
+                # (a subset of every sample is already the tests' samples: its residual decides)
+                white_t, within_t, excess_t, normal_all = noise_test(part, s, u) if coarse else (white, within, excess,
+                                                                                                 None)
                 white = white_t if white_t is not None else white
                 within, excess = (within_t, excess_t) if within_t is not None else (within, excess)
                 ends = bool((white_t is not None and white_t.white)
@@ -1324,8 +1329,9 @@ def fit(
         pred = chunks.predict(part, f["structure"], _as_dtype_values(values, jdt))
 
     metrics, per_image = _metrics(samples, obs, pred)
-    whiteness = _whiteness((pred - obs) * weights_all, pairs_all)
-    within_rounding = (float(np.mean(np.abs(pred - obs) <= quantum)) if np.any(quantum > 0) else None)
+    r_final = (pred - obs) * weights_all
+    whiteness = _whiteness(r_final, pairs_all)
+    within_rounding = _rounding(r_final, rounding_all)[0] if rounding_all is not None else None
     wall = time.perf_counter() - t_start
     result = FitResult(
         material=material, structure=structure_of(values), candidate=best, candidates=candidates,
