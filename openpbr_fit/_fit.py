@@ -523,6 +523,44 @@ def _whiteness(residual, pairs: Optional[np.ndarray]) -> Optional[Whiteness]:
     return Whiteness(rho, se, isolation, int(len(pairs)))
 
 
+FILM_FIRST_CHROMA = 0.4
+"""A layer round queues the thin film first on a parent whose residual's chromatic share (:func:`_chroma`)
+exceeds this, and otherwise in the order of :data:`LAYERS` (after the coat and the fuzz).  A film's interference shifts the hue
+of the specular reflection with angle, which no base can follow, while a coat or fuzz mostly adds or
+removes light of one colour.  With 2 cores a round runs two candidates at a time, and the first one that
+reaches the floor or the noise ends the ones queued after it, so the one queued first decides how long the
+round takes.  ``experiments/layer_order.py`` measures the better base's share on 26 captures (13 layered
+materials, clean and with 1 % noise): 0.57-0.89 under a thin film, on metals and dielectrics, and 0.00-0.25
+under a coat or fuzz, tinted ones included.  The order changes which candidate is chosen only where two
+reach the floor or the noise in one round."""
+
+
+def _chroma(residual, pairs: Optional[np.ndarray]) -> Optional[float]:
+    """The chromatic share of residuals (n, 3): Σ c_i·c_j / Σ r_i·r_j over neighbour ``pairs`` (c = r minus
+    its mean over the channels), so that noise, uncorrelated between neighbours, drops out of both sums
+    and the share is that of the smooth misfit; without pairs (data without images) Σ|c|² / Σ|r|².  None
+    when the residual has no smooth part (or is not finite)."""
+    r = np.asarray(residual, dtype=float)
+    if r.ndim != 2 or r.shape[1] != 3 or not np.all(np.isfinite(r)):
+        return None
+    c = r - r.mean(axis=1, keepdims=True)
+    if pairs is None or len(pairs) == 0:
+        num, den = float(np.sum(c * c)), float(np.sum(r * r))
+    else:
+        num = float(np.sum(c[pairs[:, 0]] * c[pairs[:, 1]]))
+        den = float(np.sum(r[pairs[:, 0]] * r[pairs[:, 1]]))
+    if not den > 0:
+        return None
+    return min(max(num / den, 0.0), 1.0)
+
+
+def _layer_order(parent_chroma: Optional[float], layers: Sequence[str] = LAYERS) -> Tuple[str, ...]:
+    """The order in which a layer round queues ``layers`` on a parent (see :data:`FILM_FIRST_CHROMA`)."""
+    if parent_chroma is not None and parent_chroma > FILM_FIRST_CHROMA and "thin_film" in layers:
+        return ("thin_film",) + tuple(l for l in layers if l != "thin_film")
+    return tuple(layers)
+
+
 # ------------------------------------------------------------------------------------------ result
 
 @dataclass
@@ -547,6 +585,9 @@ class Candidate:
     """The share of its residual's squares beyond the rounding (None for float data)."""
     ends_search: bool = False
     """It passed the noise test or the rounding test over NOISE_TEST_SAMPLES (see the notes above WHITE_Z)."""
+    chroma: Optional[float] = None
+    """The chromatic share of its residual on the search's subset (:func:`_chroma`), which orders the layer
+    round that extends it (None where it has no smooth part, or for the refine)."""
 
     @property
     def label(self) -> str:
@@ -617,6 +658,7 @@ class FitResult:
                      **({"residual_whiteness": c.whiteness.as_dict()} if c.whiteness is not None else {}),
                      **({"within_rounding": round(c.within_rounding, 5), "rounding_excess": round(c.rounding_excess, 5)}
                         if c.within_rounding is not None else {}),
+                     **({"residual_chroma": round(c.chroma, 4)} if c.chroma is not None else {}),
                      ends_search=c.ends_search)
                 for c in self.candidates
             ],
@@ -935,12 +977,18 @@ def fit(
             cancelled = (lambda: False) if final or round_over is None else round_over.is_set
             normal_all = None  # the normal equations at u over every sample, when the noise test computed them
 
+            shapes = []  # (partition, values, u) of this candidate's first start: what its results' functions take
+
             def floor_watch(c: float) -> None:
                 # below the floor no other candidate of this round can beat this one by the margin; a solve
                 # only lowers its cost, so a start at the floor already decides the round (every cost of
                 # this candidate's solves comes through here)
-                if not final and round_over is not None and math.isfinite(c) and 2.0 * c / m_data <= variance_floor:
+                if final or not math.isfinite(c) or 2.0 * c / m_data > variance_floor:
+                    return
+                if round_over is not None:
                     round_over.set()
+                if shapes:  # likely the chosen one: its results' functions are built beside its solve
+                    prebuild(key, s, *shapes[0])
 
             runs = []
             for j, extra in enumerate(starts):
@@ -958,6 +1006,8 @@ def fit(
                 problem = _Problem(part, s, **data)
                 u0 = _packed(part, {n: x for n, x in _as_dtype_values(v, jdt).items() if n in fr},
                              np.dtype(jdt).name)
+                if not shapes:
+                    shapes.append((part, v, u0))
                 if u_start is not None and u_start[0] == fr:
                     u0 = u_start[1]  # the search's own optimum (not clipped off the bounds again)
                 tc = time.perf_counter()
@@ -1013,8 +1063,10 @@ def fit(
                             or (within_t is not None and within_t >= ROUNDING_SHARE and excess_t <= LAYER_MIN_GAIN))
             if ends and round_over is not None:
                 round_over.set()  # as at the floor: no later candidate of the round can gain a layer's worth
+            if ends:
+                prebuild(key, s, part, v_start, u)
             cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0, why, white,
-                             within, excess, ends)
+                             within, excess, ends, _chroma(r_search, pairs_search) if searched else None)
             if final:
                 fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
                                    start=v_start)
@@ -1030,6 +1082,31 @@ def fit(
                 history.append((time.perf_counter() - t_start, cost, cand.label))
             say(f"{cand.label:40s} cost {cost:.4g}  BIC {bic:.1f}  {steps} steps  {cand.seconds:.1f} s")
             return cand
+
+        # the functions that the results below need for the chosen structure (its prediction over a chunk,
+        # and dx/du) are built as soon as a candidate looks chosen (it reached the floor or the noise),
+        # in a thread of their own beside the rest of the search; one that the search does not choose
+        # stops between the stages of its build
+        prebuilt: Dict[Tuple, Any] = {}
+        chosen_key: List[Optional[Tuple]] = []  # set once the search has chosen (None: it failed)
+        prebuilder = ThreadPoolExecutor(max_workers=1)
+
+        def build_results_functions(part: Partition, s: Structure, v: Mapping[str, Any], u) -> None:
+            with jax.enable_x64(dtype == "float64"):  # thread-local, as in run_candidate
+                _prediction(chunks.problems(part, s)[0], _as_dtype_values(v, jdt))
+                _dx_du(part, u)
+
+        def prebuild(key: Tuple, s: Structure, part: Partition, v: Mapping[str, Any], u) -> None:
+            def job():
+                try:
+                    with _aot.cancel_when(lambda: bool(chosen_key) and chosen_key[0] != key):
+                        build_results_functions(part, s, v, u)
+                except _aot.Cancelled:
+                    pass
+
+            with record_lock:
+                if key not in prebuilt and not search_over.is_set():
+                    prebuilt[key] = prebuilder.submit(job)
 
         def values_of(key):
             """Fitted values; the frozen ones exactly as given (not rounded through the solver's dtype)."""
@@ -1112,7 +1189,7 @@ def fit(
                     jobs = []
                     for parent in parents:
                         warm = values_of((parent.base, tuple(sorted(parent.layers))))
-                        jobs += [(parent, layer, warm) for layer in LAYERS
+                        jobs += [(parent, layer, warm) for layer in _layer_order(parent.chroma)
                                  if layer not in parent.layers and (layer != "emission" or emitting)]
                     rnd = _Round(len(jobs))
                     futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
@@ -1144,22 +1221,27 @@ def fit(
             with record_lock:
                 search_over.set()
                 candidates = list(seen.values())
+        except BaseException:
+            chosen_key.append(None)  # prebuilds still queued or running stop
+            raise
         finally:
             pool.shutdown(wait=False, cancel_futures=True)
+            prebuilder.shutdown(wait=False)
         key = (best.base, tuple(sorted(best.layers)))
+        chosen_key.append(key)
         m_search = int(arrays_search["observed"].size)
-        # the functions the results below need for the chosen structure (its prediction, unpacking and
-        # dx/du) are built in a thread beside the refine, whose time is spent in XLA with the GIL released
+        # the results' functions of the chosen structure, unless already built (see prebuild), are built
+        # in a thread beside the refine, whose time is spent in XLA with the GIL released
         f_chosen = fitted[key]
+        early = prebuilt.get(key)
 
-        def build_results_functions():
-            with jax.enable_x64(dtype == "float64"):  # thread-local, as in run_candidate
-                _prediction(chunks.problems(f_chosen["part"], f_chosen["structure"])[0],
-                            _as_dtype_values(values_of(key), jdt))
-                _dx_du(f_chosen["part"], f_chosen["u"])
+        def results_functions():
+            if early is not None:
+                early.result()  # (one build at a time: a second one of the same function would not wait)
+            build_results_functions(f_chosen["part"], f_chosen["structure"], values_of(key), f_chosen["u"])
 
-        builder = ThreadPoolExecutor(max_workers=1)
-        ready = builder.submit(build_results_functions)
+        builder = ThreadPoolExecutor(max_workers=1)  # not queued behind a prebuild of another structure
+        ready = builder.submit(results_functions)
         builder.shutdown(wait=False)
         # refine the chosen structure on every sample, from the search's values -- unless the subset
         # fit is already at the dtype's rounding level (more samples cannot change what it found)

@@ -57,6 +57,10 @@ def test_search_picks_the_true_structure(name):
             assert base.within_rounding >= ROUNDING_SHARE and base.rounding_excess <= LAYER_MIN_GAIN
         else:
             assert base.whiteness.white and base.within_rounding is None  # (an EXR: no rounding bound)
+    layers = set(true_structure(truth).split("+")[1:]) & {"coat", "fuzz", "thin_film"}
+    if layers:  # the better base's residual is chromatic under a thin film only (see _fit.FILM_FIRST_CHROMA)
+        better = min((c for c in r.candidates if set(c.layers) <= {"anisotropic", "emission"}), key=lambda c: c.bic)
+        assert (better.chroma > _fit_module().FILM_FIRST_CHROMA) == ("thin_film" in layers), better.chroma
     # a layer the search tried and removed leaves no fitted inputs behind: they are disabled, not free
     assert not set(r.free) & set(r.disabled), set(r.free) & set(r.disabled)
     assert not set(r.std_errors) & set(r.disabled)
@@ -137,6 +141,33 @@ def test_whiteness_tells_noise_from_a_smooth_misfit():
     # too few pairs decide nothing; no pairs or a zero residual give no test at all
     assert not _whiteness(0.01 * noise[:40], _neighbour_pairs(s, everything[:40])).white
     assert _whiteness(noise, None) is None and _whiteness(np.zeros_like(noise), pairs) is None
+
+
+def test_chroma_measures_the_colour_of_the_smooth_misfit_only():
+    from openpbr_fit._fit import _chroma, _neighbour_pairs
+
+    w, h = 64, 64
+    s = _grid_samples(w, h, 2)
+    pairs = _neighbour_pairs(s, np.arange(len(s)))
+    rng = np.random.default_rng(2)
+    noise = 0.01 * rng.normal(size=(len(s), 3))  # its channels differ: 2/3 of its energy is chromatic
+    x = (np.asarray(s.pixel) % w) / w
+    grey = np.sin(5.0 * x)[:, None] * np.ones(3)
+    hue = np.sin(5.0 * x)[:, None] * np.array([1.0, -0.5, -0.5])  # a shift of hue: no mean over the channels
+    assert _chroma(noise, None) == pytest.approx(2.0 / 3.0, abs=0.02)  # without pairs, noise counts
+    assert abs(_chroma(noise + 0.05 * grey, pairs)) < 0.05  # with pairs it drops out
+    assert _chroma(noise + 0.05 * hue, pairs) > 0.95
+    assert _chroma(noise + 0.05 * (grey + hue), pairs) == pytest.approx(1.0 / 3.0, abs=0.03)  # 1.5 / (3 + 1.5)
+    assert _chroma(np.zeros_like(noise), pairs) is None and _chroma(np.full_like(noise, np.nan), pairs) is None
+
+
+def test_a_round_queues_the_thin_film_first_on_a_chromatic_residual():
+    from openpbr_fit._fit import FILM_FIRST_CHROMA, LAYERS, _layer_order
+
+    assert _layer_order(None) == LAYERS and _layer_order(FILM_FIRST_CHROMA) == LAYERS
+    first = _layer_order(FILM_FIRST_CHROMA + 0.01)
+    assert first[0] == "thin_film" and sorted(first) == sorted(LAYERS)
+    assert _layer_order(0.9, ("coat", "fuzz")) == ("coat", "fuzz")
 
 
 def test_search_subset_of_a_large_capture_holds_neighbour_pairs():
