@@ -32,6 +32,7 @@ from openpbr_fit import _fit  # noqa: E402
 from openpbr_fit._render import write_capture  # noqa: E402
 from _readme import replace_section  # noqa: E402
 from make_synthetic import sphere_scene  # noqa: E402
+from recovery import structure_label  # noqa: E402
 
 # name: (example stem, changes to it)
 CASES = {
@@ -57,8 +58,6 @@ CASES = {
     "tinted fuzz on brick": ("brick", {"fuzz_weight": 1.0, "fuzz_roughness": 0.3, "fuzz_color": (0.9, 0.8, 0.7)}),
 }
 NOISE = (0.0, 0.01)
-LAYER_OF = {"coat": "coat_weight", "fuzz": "fuzz_weight", "thin_film": "thin_film_weight",
-            "emission": "emission_luminance", "anisotropic": "specular_roughness_anisotropy"}
 
 
 def _base_layers(c) -> bool:
@@ -79,9 +78,7 @@ def main(argv=None) -> int:
                 warnings.simplefilter("ignore")  # example files clamp a few out-of-range colours
                 base = opf.Material.load(Path(args.examples) / f"open_pbr_{stem}.mtlx")
             material = opf.Material({**base.parameters, **changes})
-            p = material.parameters
-            truth = "+".join(("metal" if p["base_metalness"] == 1.0 else "dielectric",) + tuple(sorted(
-                layer for layer, w in LAYER_OF.items() if p[w] > 0)))
+            truth = structure_label(material.parameters)
             for noise in NOISE:
                 folder = Path(tmp) / f"capture_{len(rows)}"
                 write_capture(folder, material, scene, noise=noise, seed=3)

@@ -45,8 +45,8 @@ the pixel values are decoded).
 ``quantum[s]`` bounds the rounding of an integer image's code values in the units of ``observed``:
 half a code step, decoded at the pixel's code value (the larger of ``decode(v + h) - decode(v)`` and
 ``decode(v) - decode(v - h)``, with ``h = 0.5 / code_max``) and carried through the colour matrix by its
-absolute values: the largest error that rounding each Rec.709 channel can give an ACEScg channel.  It is 0 for float images and
-for MERL and table data.
+absolute values: the largest error that rounding each Rec.709 channel can give an ACEScg channel.  It is 0
+for float images and for MERL and table data.
 """
 
 from __future__ import annotations

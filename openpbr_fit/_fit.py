@@ -527,12 +527,12 @@ FILM_FIRST_CHROMA = 0.4
 """A layer round queues the thin film first on a parent whose residual's chromatic share (:func:`_chroma`)
 exceeds this, and otherwise in the order of :data:`LAYERS` (after the coat and the fuzz).  A film's
 interference shifts the hue of the specular reflection with angle, which no base can follow, while a coat
-or fuzz mostly adds or removes light of one colour.  With 2 cores a round runs two candidates at a time, and the first one that
-reaches the floor or the noise ends the ones queued after it, so the one queued first decides how long the
-round takes.  ``experiments/layer_order.py`` measures the better base's share on 26 captures (13 layered
-materials, clean and with 1 % noise): 0.57-0.89 under a thin film, on metals and dielectrics, and 0.00-0.25
-under a coat or fuzz, tinted ones included.  The order changes which candidate is chosen only where two
-reach the floor or the noise in one round."""
+or fuzz mostly adds or removes light of one colour.  With 2 cores a round runs two candidates at a time,
+and the first one that reaches the floor or the noise ends the ones queued after it, so the one queued
+first decides how long the round takes.  ``experiments/layer_order.py`` measures the better base's share
+on 26 captures (13 layered materials, clean and with 1 % noise): 0.57-0.89 under a thin film, on metals
+and dielectrics, and 0.00-0.25 under a coat or fuzz, tinted ones included.  The order changes which
+candidate is chosen only where two reach the floor or the noise in one round."""
 
 
 def _chroma(residual, pairs: Optional[np.ndarray]) -> Optional[float]:

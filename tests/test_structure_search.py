@@ -15,13 +15,7 @@ import numpy as np
 import pytest
 
 import openpbr_fit as opf
-from openpbr_fit._fit import LAYER_MIN_GAIN, ROUNDING_SHARE
-
-
-def _fit_module():
-    from openpbr_fit import _fit
-
-    return _fit
+from openpbr_fit._fit import FILM_FIRST_CHROMA, LAYER_MIN_GAIN, ROUNDING_SHARE, SEARCH_PAIRS
 
 DATA = Path(__file__).resolve().parents[1] / "data_synthetic"
 LAYER_OF = {"coat_weight": "coat", "fuzz_weight": "fuzz", "thin_film_weight": "thin_film",
@@ -60,7 +54,7 @@ def test_search_picks_the_true_structure(name):
     layers = set(true_structure(truth).split("+")[1:]) & {"coat", "fuzz", "thin_film"}
     if layers:  # the better base's residual is chromatic under a thin film only (see _fit.FILM_FIRST_CHROMA)
         better = min((c for c in r.candidates if set(c.layers) <= {"anisotropic", "emission"}), key=lambda c: c.bic)
-        assert (better.chroma > _fit_module().FILM_FIRST_CHROMA) == ("thin_film" in layers), better.chroma
+        assert (better.chroma > FILM_FIRST_CHROMA) == ("thin_film" in layers), better.chroma
     # a layer the search tried and removed leaves no fitted inputs behind: they are disabled, not free
     assert not set(r.free) & set(r.disabled), set(r.free) & set(r.disabled)
     assert not set(r.std_errors) & set(r.disabled)
@@ -162,7 +156,7 @@ def test_chroma_measures_the_colour_of_the_smooth_misfit_only():
 
 
 def test_a_round_queues_the_thin_film_first_on_a_chromatic_residual():
-    from openpbr_fit._fit import FILM_FIRST_CHROMA, LAYERS, _layer_order
+    from openpbr_fit._fit import LAYERS, _layer_order
 
     assert _layer_order(None) == LAYERS and _layer_order(FILM_FIRST_CHROMA) == LAYERS
     first = _layer_order(FILM_FIRST_CHROMA + 0.01)
@@ -187,12 +181,17 @@ def test_search_subset_of_a_large_capture_holds_neighbour_pairs():
                                                                                 replace=False)))
 
 
+def _noisy_copper_capture(folder, **changes):
+    """The copper example (with ``changes``) and 1 % noise, rendered like data_synthetic/metal."""
+    copper = opf.Material.load(Path(__file__).parent / "data" / "openpbr_spec" / "examples" / "open_pbr_copper.mtlx")
+    return opf.write_capture(folder, opf.Material({**copper.parameters, **changes}), DATA / "metal", noise=0.01,
+                             seed=1)
+
+
 @pytest.fixture(scope="module")
 def noisy_copper(tmp_path_factory):
     """The copper example with 1 % noise, rendered like data_synthetic/metal."""
-    examples = Path(__file__).parent / "data" / "openpbr_spec" / "examples"
-    copper = opf.Material.load(examples / "open_pbr_copper.mtlx")
-    return opf.write_capture(tmp_path_factory.mktemp("noisy") / "copper", copper, DATA / "metal", noise=0.01, seed=1)
+    return _noisy_copper_capture(tmp_path_factory.mktemp("noisy") / "copper")
 
 
 def test_noisy_metal_gains_no_layer(noisy_copper, monkeypatch):
@@ -211,11 +210,7 @@ def test_noisy_metal_gains_no_layer(noisy_copper, monkeypatch):
 @pytest.fixture(scope="module")
 def noisy_rough_copper(tmp_path_factory):
     """The copper example at roughness 0.15 (as data_synthetic/metal) with 1 % noise."""
-    examples = Path(__file__).parent / "data" / "openpbr_spec" / "examples"
-    copper = opf.Material.load(examples / "open_pbr_copper.mtlx")
-    rough = opf.Material({**copper.parameters, "specular_roughness": 0.15})
-    return opf.write_capture(tmp_path_factory.mktemp("noisy") / "rough_copper", rough, DATA / "metal", noise=0.01,
-                             seed=1)
+    return _noisy_copper_capture(tmp_path_factory.mktemp("noisy") / "rough_copper", specular_roughness=0.15)
 
 
 def test_noisy_metal_ends_the_search_at_the_noise(noisy_rough_copper):
@@ -239,7 +234,7 @@ def test_noisy_metal_ends_the_search_at_the_noise(noisy_rough_copper):
     assert sec["residual_whiteness"]["neighbour_correlation"] == pytest.approx(r.whiteness.correlation, abs=1e-4)
     assert metal.ends_search and not dielectric.ends_search
     # the test ran over every sample of the capture (not only the search's subset), as does the final one
-    assert r.whiteness.white and r.whiteness.pairs == metal.whiteness.pairs > 10 * _fit_module().SEARCH_PAIRS
+    assert r.whiteness.white and r.whiteness.pairs == metal.whiteness.pairs > 10 * SEARCH_PAIRS
     assert all("residual_whiteness" in c for c in sec["candidates"])
     assert "white" in repr(r)
 
