@@ -291,6 +291,13 @@ FILM_GRID_THICKNESS = tuple(float(t) for t in np.linspace(0.05, 1.0, 48))
 """(µm) from above the 30 nm where the film fades out: a vanishing film would merely win the grid
 back for the warm start, which was fitted without one."""
 FILM_START_IOR = (1.4, 2.0, 2.6)
+FILM_OPTICAL_STARTS = 2
+"""The LM starts at this many of the grid's best optical thicknesses (0.05 µm apart), each with the IORs
+of :data:`FILM_START_IOR`."""
+FILM_NEUTRAL = ("specular_color", "specular_ior")
+"""Taken from the fit's start (by default white and 1.5), not from the parent, for a film's grid and
+starts: a parent fitted without the film bends its specular colour and IOR to mimic the film's tint
+and brightness, which moves the grid's minimum off the true optical thickness."""
 
 
 @cached_jit
@@ -307,22 +314,24 @@ def _grid_costs(problem: "_Problem", values, names: Tuple[str, ...], grid):
     return jax.lax.map(one, grid, batch_size=16)
 
 
-def _film_starts(problem: "_Problem", values: Mapping[str, Any], dtype) -> List[Dict[str, float]]:
+def _film_starts(problem: "_Problem", values: Mapping[str, Any], dtype,
+                 neutral: Mapping[str, Any]) -> List[Dict[str, Any]]:
     """Starts for a thin film: its cost depends on the optical thickness n·d in narrow basins (one per
     interference order) and on the IOR in wider ones, so the optical thickness comes from a grid of
-    the cost (forward evaluations only, everything else at its warm value, the film at full
-    weight), and the LM starts at the two best optical thicknesses with three IORs each."""
+    the cost (forward evaluations only, the film at full weight), and the LM starts at the best
+    optical thicknesses with several IORs each.  The grid and the starts take the parent's values
+    but for ``neutral`` (see :data:`FILM_NEUTRAL`)."""
     grid = np.array([(n, d) for n in FILM_GRID_IOR for d in FILM_GRID_THICKNESS])
-    v = _as_dtype_values({**values, "thin_film_weight": 1.0}, dtype)
+    v = _as_dtype_values({**values, **neutral, "thin_film_weight": 1.0}, dtype)
     costs = np.asarray(_grid_costs(problem, v, ("thin_film_ior", "thin_film_thickness"), device_array(grid, dtype)))
     optical = grid[:, 0] * grid[:, 1]
     best: List[float] = []
     for i in np.argsort(np.where(np.isfinite(costs), costs, np.inf)):
         if all(abs(optical[i] - b) > 0.05 for b in best):
             best.append(float(optical[i]))
-        if len(best) == 2:
+        if len(best) == FILM_OPTICAL_STARTS:
             break
-    return [{"thin_film_ior": n, "thin_film_thickness": nd / n} for nd in best for n in FILM_START_IOR]
+    return [{**neutral, "thin_film_ior": n, "thin_film_thickness": nd / n} for nd in best for n in FILM_START_IOR]
 
 
 PROGRESS_STEPS = 15
@@ -961,7 +970,8 @@ def fit(
             fr, frozen_why = _free_for(values0, base, free, tuple(freeze))
             s = structure_of(values0)
             if starts == "film grid":
-                starts = _film_starts(_Problem(Partition((), {}), s, **data), values0, jdt)
+                starts = _film_starts(_Problem(Partition((), {}), s, **data), values0, jdt,
+                                      {k: start[k] for k in FILM_NEUTRAL})
             # the overrides that apply to this candidate's free parameters, each once
             unique: Dict[Tuple, Dict] = {}
             for extra in starts or [{}]:

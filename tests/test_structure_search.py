@@ -340,3 +340,19 @@ def test_a_build_waits_beside_an_earlier_solve_only_in_a_round_that_built_nothin
     cold.seat(0).set()
     with pytest.raises(_aot.Cancelled):
         cold.seat(1).hold_build()
+
+
+def test_a_film_on_a_dielectric_is_found_at_its_optical_thickness(tmp_path):
+    """A film on the gray card (0.3 µm, IOR 2.2; experiments/layer_order.py).  Fitted without the film, the
+    dielectric base bends its specular colour to green and its IOR to about 2.6 to mimic it; the film's grid
+    from those values ranked the true optical thickness 30th of 49 (on layer_order.py's capture), and the
+    search took a coat and fuzz besides a film elsewhere.  From the start's own specular colour and IOR (``_fit.FILM_NEUTRAL``) the grid finds
+    it."""
+    gray = opf.Material.load(Path(__file__).parent / "data" / "openpbr_spec" / "examples" / "open_pbr_gray_card.mtlx")
+    truth = {"specular_roughness": 0.3, "thin_film_weight": 1.0, "thin_film_thickness": 0.3, "thin_film_ior": 2.2}
+    folder = opf.write_capture(tmp_path / "film", opf.Material({**gray.parameters, **truth}), DATA / "thin_film")
+    r = opf.fit(folder)
+    assert r.candidate.label == "dielectric+thin_film", [c.label for c in r.candidates]
+    assert r.parameters["thin_film_thickness"] == pytest.approx(0.3, rel=0.02)
+    assert r.parameters["thin_film_ior"] == pytest.approx(2.2, rel=0.02)
+    assert r.metrics["relative_rmse"] <= 2e-4
