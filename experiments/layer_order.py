@@ -87,7 +87,14 @@ def main(argv=None) -> int:
                 wall = time.perf_counter() - t0
                 bases = [c for c in r.candidates if _base_layers(c)]
                 better = min(bases, key=lambda c: c.bic)
-                rows.append(dict(name=name, noise=noise, truth=truth, chosen=r.fit_section()["structure"],
+                film, film_ok = "", None
+                if "thin_film" in truth:  # the film's thickness and IOR, fitted / true
+                    p, t = r.parameters, material.parameters
+                    film_ok = all(abs(p[k] / t[k] - 1.0) <= 0.02 for k in ("thin_film_thickness", "thin_film_ior"))
+                    film = (f"{p['thin_film_thickness']:.3f} µm, {p['thin_film_ior']:.2f} / "
+                            f"{t['thin_film_thickness']:.3f} µm, {t['thin_film_ior']:.2f}")
+                rows.append(dict(name=name, noise=noise, truth=truth, chosen=r.fit_section()["structure"], film=film,
+                                 film_ok=film_ok,
                                  base=better.label, chroma=better.chroma,
                                  film_first=_fit._layer_order(better.chroma)[0] == "thin_film", wall=wall))
                 row = rows[-1]
@@ -106,13 +113,17 @@ def main(argv=None) -> int:
              f"under a thin film, {min(other):.2f}–{max(other):.2f} under a coat or fuzz; threshold "
              f"`FILM_FIRST_CHROMA` = {_fit.FILM_FIRST_CHROMA}.",
              f"* The round queued the thin film first exactly where the truth has one in {right} of {len(rows)} captures; "
-             f"the chosen structure is the true one in {sum(r['chosen'] == r['truth'] for r in rows)} of {len(rows)}.",
+             f"the chosen structure is the true one in {sum(r['chosen'] == r['truth'] for r in rows)} of {len(rows)}; "
+             f"the film's thickness and IOR are within 2 % of the truth in {sum(bool(r['film_ok']) for r in rows)} of "
+             f"the {sum(r['film_ok'] is not None for r in rows)} film captures.",
              "",
-             "| capture | noise | true structure | chosen | better base | chromatic share | film queued first |",
-             "|---|---|---|---|---|---|---|"]
+             "| capture | noise | true structure | chosen | film: fitted / true | better base | chromatic share | "
+             "film queued first |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         chroma = "n/a" if r["chroma"] is None else f"{r['chroma']:.3f}"
-        lines.append(f"| {r['name']} | {100 * r['noise']:.0f} % | {r['truth']} | {r['chosen']} | {r['base']} | "
+        lines.append(f"| {r['name']} | {100 * r['noise']:.0f} % | {r['truth']} | {r['chosen']} | {r['film'] or '-'} | "
+                     f"{r['base']} | "
                      f"{chroma} | {'yes' if r['film_first'] else 'no'} |")
     text = "\n".join(lines)
     out = Path(args.out)
