@@ -228,9 +228,10 @@ class _Chunks:
         return self.join([np.asarray(o, dtype=float) for o in outs])
 
     def curvature(self, partition: Partition, structure: Structure, u):
-        """½‖r‖² and JᵀJ at u over every sample (summed over the chunks)."""
+        """½‖r‖², JᵀJ and Jᵀr at u over every sample (summed over the chunks)."""
         outs = [_curvature(p, u) for p in self.problems(partition, structure)]
-        return (sum(float(c) for c, _ in outs), np.sum([np.asarray(j, dtype=float) for _, j in outs], axis=0))
+        return (sum(float(c) for c, _, _ in outs), np.sum([np.asarray(j, dtype=float) for _, j, _ in outs], axis=0),
+                np.sum([np.asarray(g, dtype=float) for _, _, g in outs], axis=0))
 
 
 @cached_jit
@@ -375,7 +376,7 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
 @cached_jit
 def _curvature(problem: _Problem, u):
     _, cost, jtj, jtr, _ = _normal_equations(lambda y, a: (problem(y), None), u, None)
-    return cost, jtj
+    return cost, jtj, jtr
 
 
 @cached_jit
@@ -1131,6 +1132,36 @@ def fit(
             problems = chunks.problems(fitted[key]["part"], fitted[key]["structure"])
             return lambda u: _summed_normal_equations(problems, u, solver, max_steps, tol_r, tol_a)
 
+        def precise_curvature(part: Partition, s: Structure, u) -> Tuple[np.ndarray, np.ndarray]:
+            """JᵀJ over every sample and dx/du at u, evaluated in float64 (for a covariance that float32 cannot
+            resolve; see COVARIANCE_RCOND)."""
+            with jax.enable_x64(True):
+                ch = _Chunks({k: np.asarray(a) for k, a in columns.items()}, chunks.size,
+                             lambda a: device_array(a, jnp.float64))
+                part64 = Partition(part.free, _as_dtype_values(part.frozen, jnp.float64))
+                u64 = device_array(np.asarray(u, dtype=float), jnp.float64)
+                return ch.curvature(part64, s, u64)[1], np.asarray(_dx_du(part64, u64), dtype=float)
+
+        def unresolved_in_float32(part: Partition, u, jtj) -> bool:
+            """Whether float32's JᵀJ at u leaves a direction unresolved (see COVARIANCE_RCOND)."""
+            dxdu = np.asarray(_dx_du(part, u), dtype=float)
+            jtj = np.asarray(jtj, dtype=float)
+            live = (np.abs(dxdu) > 1e-30) & np.all(np.isfinite(jtj), axis=0)
+            return bool(live.any()) and bool(_covariance(jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live]),
+                                                         COVARIANCE_RCOND["float32"])[1].any())
+
+        def polish(part: Partition, s: Structure, u):
+            """LM steps in float64 over every sample from u: (u, ½‖r‖², JᵀJ, steps).  Along a direction that
+            float32's JᵀJ cannot resolve its solve stops wherever its steps became too small to measure."""
+            with jax.enable_x64(True):
+                ch = _Chunks({k: np.asarray(a) for k, a in columns.items()}, chunks.size,
+                             lambda a: device_array(a, jnp.float64))
+                part64 = Partition(part.free, _as_dtype_values(part.frozen, jnp.float64))
+                u64 = device_array(np.asarray(u, dtype=float), jnp.float64)
+                y, cost, _, n, jtj, _, _ = solve_summed(lambda y_: ch.curvature(part64, s, y_), u64, m,
+                                                        steps=POLISH_STEPS, rtol=1e-10, box=part64.box(jnp.float64))
+                return np.asarray(y, dtype=float), cost, np.asarray(jtj, dtype=float), n
+
         def refine_summed(key, cand: Candidate, at_u=None) -> Candidate:
             """The chosen structure's ``lm`` solve on every sample, from the search's optimum (``at_u``: the
             normal equations there, when already evaluated); the LM steps are taken on the host
@@ -1278,6 +1309,18 @@ def fit(
         ready.result()
         f = fitted[key]
         part, u = f["part"], f["u"]
+        precise = False  # JᵀJ from float64
+        if dtype == "float32" and solver == "lm" and f["jtj"] is not None and part.size and unresolved_in_float32(
+                part, u, f["jtj"]):
+            tp = time.perf_counter()
+            u64, cost64, jtj64, n64 = polish(part, f["structure"], u)
+            if math.isfinite(cost64) and cost64 <= best.cost * (1.0 + 1e-6):
+                u = device_array(u64, jdt)
+                fitted[key] = f = dict(f, u=u, jtj=jtj64)
+                best = dataclasses.replace(best, cost=cost64, iterations=best.iterations + n64)
+                precise = True
+                say(f"{best.label + ' (float64)':40s} cost {cost64:.4g}  {n64} steps  "
+                    f"{time.perf_counter() - tp:.1f} s")
         values = values_of(key)
         warnings_out: List[str] = []
 
@@ -1335,7 +1378,7 @@ def fit(
         elif f["jtj"] is not None:  # fitted on the subset only: its curvature scaled to all samples
             cost_u, jtj = cost_of(values_of(key)), np.asarray(f["jtj"], dtype=float) * (m / m_search)
         else:
-            cost_u, jtj = chunks.curvature(part, f["structure"], u)
+            cost_u, jtj, _ = chunks.curvature(part, f["structure"], u)
         jtj = np.asarray(jtj, dtype=float)
         k = part.size
         dof = max(m - k, 1)
@@ -1351,9 +1394,17 @@ def fit(
             jtj_x = np.zeros_like(jtj)
             jtj_x[np.ix_(live, live)] = jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live])
             cov_x = np.zeros_like(jtj)
+            unresolved = np.zeros(k, bool)
             if live.any():
-                cov_x[np.ix_(live, live)] = np.linalg.pinv(jtj_x[np.ix_(live, live)], rcond=1e-10,
-                                                           hermitian=True) * s2
+                sub = np.ix_(live, live)
+                cov_l, bad = _covariance(jtj_x[sub], COVARIANCE_RCOND["float64" if precise else dtype])
+                if bad.any() and dtype == "float32" and not precise:  # JᵀJ again in float64 (compiled for this case only)
+                    jtj64, dxdu64 = precise_curvature(part, f["structure"], u)
+                    jtj_x = np.zeros_like(jtj)
+                    jtj_x[sub] = jtj64[sub] / np.outer(dxdu64[live], dxdu64[live])
+                    cov_l, bad = _covariance(jtj_x[sub], COVARIANCE_RCOND["float64"])
+                cov_x[sub] = cov_l * s2
+                unresolved[live] = bad
             sd = np.sqrt(np.clip(np.diag(cov_x), 0.0, None))
             i = 0
             for name in part.free:
@@ -1370,6 +1421,10 @@ def fit(
             jtj = jtj_x
             col_norm = np.sqrt(np.diag(jtj))
             judge = math.sqrt(max(s2, SIGNIFICANCE ** 2) / s2) if s2 > 0 else math.inf
+            slices, i = {}, 0
+            for name in part.free:
+                slices[name] = slice(i, i + PARAMETERS[name].channels)
+                i += PARAMETERS[name].channels
             i = 0
             for name in part.free:
                 c = PARAMETERS[name].channels
@@ -1386,7 +1441,12 @@ def fit(
                     r_values = residuals_of(values)
                 flat = np.any(sdv > 0.5 * width) or (weak and _flat_over_range(name, values, residuals_of,
                                                                                  r_values))
-                if name in at_bound:
+                tied = [n2 for n2 in part.free if n2 != name and unresolved[slices[n2]].any()]
+                if unresolved[i:i + c].any():  # (its std from the resolved directions only would be far too small)
+                    std[name] = None
+                    undetermined[name] = ("it trades off against " + ", ".join(tied or ["itself"]) + " in a "
+                                          "combination that the data do not resolve")
+                elif name in at_bound:
                     std[name] = None  # one-sided: the value sits on its bound
                     if flat:  # ... and moving it off the bound would barely change the images
                         undetermined[name] = "on its bound, where the data barely constrain it"
@@ -1543,6 +1603,32 @@ def _gather_round(futures, rnd: _Round, poll: float = 0.05) -> list:
     for fut in futures[len(keep):]:
         fut.cancel()
     return [fut.result() for fut in keep if not fut.cancelled()]
+
+
+COVARIANCE_RCOND = {"float32": 1e-5, "float64": 1e-12}
+"""Eigenvalues of JᵀJ's correlation form below this fraction of the largest are not resolved at the
+dtype's precision.  (A copper capture at roughness 0.02 with 1 % noise has one at 2.1e-7 in float64,
+1.0e-7 from float32's JᵀJ: its F0 trades against its roughness and F82 tint.)"""
+LOADING = 0.1
+POLISH_STEPS = 100
+"""float64 LM steps, at most, of a float32 fit whose JᵀJ leaves a direction unresolved (see the fit's polish)."""
+"""A parameter takes part in an unresolved direction when its share of the (unit) eigenvector exceeds this."""
+
+
+def _covariance(jtj: np.ndarray, rcond: float) -> Tuple[np.ndarray, np.ndarray]:
+    """(JᵀJ)⁻¹ through the correlation form D^-½ JᵀJ D^-½ (D its diagonal), so that which directions count
+    as resolved does not depend on the parameters' units: a narrow highlight's roughness has a curvature
+    10¹¹ times a colour's, and a pseudo-inverse cut relative to it would give the colours zero variance.
+
+    Returns (the inverse over the resolved eigen-directions, the entries that load on an unresolved one by
+    more than :data:`LOADING`: their variance is not known, and far larger than the first part says)."""
+    d = np.sqrt(np.clip(np.diag(jtj), 0.0, None))
+    d = np.where(d > 0, d, 1.0)
+    w, v = np.linalg.eigh(jtj / np.outer(d, d))
+    ok = w > rcond * max(float(w.max()), 0.0)
+    inv = (v[:, ok] / w[ok]) @ v[:, ok].T
+    unresolved = np.any(np.abs(v[:, ~ok]) > LOADING, axis=1) if (~ok).any() else np.zeros(len(d), bool)
+    return inv / np.outer(d, d), unresolved
 
 
 def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: np.ndarray) -> bool:

@@ -356,3 +356,36 @@ def test_a_film_on_a_dielectric_is_found_at_its_optical_thickness(tmp_path):
     assert r.parameters["thin_film_thickness"] == pytest.approx(0.3, rel=0.02)
     assert r.parameters["thin_film_ior"] == pytest.approx(2.2, rel=0.02)
     assert r.metrics["relative_rmse"] <= 2e-4
+
+
+def test_a_narrow_metal_highlight_gets_honest_standard_errors(noisy_copper):
+    """At roughness 0.02 the highlights are a few pixels and F0 trades against the roughness (and the F82
+    tint): JᵀJ's correlation form has an eigenvalue of about 1e-7, which float32 cannot resolve.  A
+    pseudo-inverse cut relative to the roughness's curvature (10¹¹ times a colour's) gave base_color a
+    standard error of 3e-5 at an error of 0.1; and the float32 solve stopped partway along that direction."""
+    r = opf.fit(noisy_copper, structure="metal")
+    se = np.asarray(r.std_errors["base_color"])
+    assert np.all(se > 0.005), se
+    strongest = {frozenset((a.split("[")[0], b.split("[")[0])) for a, b, c in r.correlations if abs(c) > 0.99}
+    assert frozenset(("base_color", "specular_roughness")) in strongest, r.correlations
+    # the float32 fit ends where a float64 fit does (its float64 polish), to a small part of its error
+    r64 = opf.fit(noisy_copper, structure="metal", dtype="float64")
+    np.testing.assert_allclose(r.parameters["base_color"], r64.parameters["base_color"], atol=0.05 * se.min())
+    np.testing.assert_allclose(se, r64.std_errors["base_color"], rtol=0.05)
+
+
+def test_covariance_cuts_unresolved_directions_independently_of_units():
+    from openpbr_fit._fit import _covariance
+
+    # two parameters 10^11 apart in curvature, correlated 0.5: both resolved, the exact inverse
+    a = np.array([[1e11, 0.5 * 10 ** 5.5], [0.5 * 10 ** 5.5, 1.0]])
+    cov, unresolved = _covariance(a, 1e-12)
+    assert not unresolved.any()
+    np.testing.assert_allclose(cov, np.linalg.inv(a), rtol=1e-9)
+    # (a pseudo-inverse cut at 1e-10 of the largest eigenvalue drops the second direction: zero variance)
+    assert np.linalg.pinv(a, rcond=1e-10, hermitian=True)[1, 1] < 1e-3 * np.linalg.inv(a)[1, 1]
+    # an exactly degenerate pair (two equal columns) beside a resolved parameter: only the pair is flagged
+    j = np.array([[1.0, 1.0, 0.0], [2.0, 2.0, 1.0], [0.5, 0.5, 3.0], [1.0, 1.0, -1.0]])
+    cov, unresolved = _covariance(j.T @ j, 1e-12)
+    assert list(unresolved) == [True, True, False]
+    assert np.all(np.isfinite(cov))
