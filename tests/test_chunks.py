@@ -51,10 +51,11 @@ def test_chunks_cover_every_sample_once(problem_parts):
                                    np.asarray(whole.predict(values)), rtol=1e-12, atol=1e-15)
         # summed normal equations = the one-pass ones
         _, cost, jtj, jtr, _ = _solvers._normal_equations(lambda y, a: (whole(y), None), u, None)
-        cost_c, jtj_c = chunks.curvature(part, whole.structure, u)
+        cost_c, jtj_c, jtr_c = chunks.curvature(part, whole.structure, u)
         assert float(cost) > 0
         np.testing.assert_allclose(cost_c, float(cost), rtol=1e-10)
         np.testing.assert_allclose(jtj_c, np.asarray(jtj), rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(jtr_c, np.asarray(jtr), rtol=1e-10, atol=1e-14)
 
 
 def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
