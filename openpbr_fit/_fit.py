@@ -1142,13 +1142,16 @@ def fit(
                 u64 = device_array(np.asarray(u, dtype=float), jnp.float64)
                 return ch.curvature(part64, s, u64)[1], np.asarray(_dx_du(part64, u64), dtype=float)
 
-        def unresolved_in_float32(part: Partition, u, jtj) -> bool:
-            """Whether float32's JᵀJ at u leaves a direction unresolved (see COVARIANCE_RCOND)."""
+        def unresolved_in_float32(part: Partition, u, jtj, values: Mapping[str, Any]) -> bool:
+            """Whether float32's JᵀJ at u leaves a direction unresolved among the parameters that pass the
+            undetermined test's linear screen (see COVARIANCE_RCOND; the others, such as a base's lobe
+            hidden under a coat, are judged by the range scan)."""
             dxdu = np.asarray(_dx_du(part, u), dtype=float)
             jtj = np.asarray(jtj, dtype=float)
             live = (np.abs(dxdu) > 1e-30) & np.all(np.isfinite(jtj), axis=0)
-            return bool(live.any()) and bool(_covariance(jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live]),
-                                                         COVARIANCE_RCOND["float32"])[1].any())
+            jtj_x = np.zeros_like(jtj)
+            jtj_x[np.ix_(live, live)] = jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live])
+            return _unresolved_among(jtj_x, live & _strong(part, values, jtj_x, m))
 
         def polish(part: Partition, s: Structure, u):
             """LM steps in float64 over every sample from u: (u, ½‖r‖², JᵀJ, steps).  Along a direction that
@@ -1311,7 +1314,7 @@ def fit(
         part, u = f["part"], f["u"]
         precise = False  # JᵀJ from float64
         if dtype == "float32" and solver == "lm" and f["jtj"] is not None and part.size and unresolved_in_float32(
-                part, u, f["jtj"]):
+                part, u, f["jtj"], values_of(key)):
             tp = time.perf_counter()
             u64, cost64, jtj64, n64 = polish(part, f["structure"], u)
             if math.isfinite(cost64) and cost64 <= best.cost * (1.0 + 1e-6):
@@ -1395,14 +1398,19 @@ def fit(
             jtj_x[np.ix_(live, live)] = jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live])
             cov_x = np.zeros_like(jtj)
             unresolved = np.zeros(k, bool)
+            strong = _strong(part, values, jtj_x, m)
             if live.any():
                 sub = np.ix_(live, live)
                 cov_l, bad = _covariance(jtj_x[sub], COVARIANCE_RCOND["float64" if precise else dtype])
-                if bad.any() and dtype == "float32" and not precise:  # JᵀJ again in float64 (compiled for this case only)
-                    jtj64, dxdu64 = precise_curvature(part, f["structure"], u)
-                    jtj_x = np.zeros_like(jtj)
-                    jtj_x[sub] = jtj64[sub] / np.outer(dxdu64[live], dxdu64[live])
-                    cov_l, bad = _covariance(jtj_x[sub], COVARIANCE_RCOND["float64"])
+                if dtype == "float32" and not precise:
+                    if _unresolved_among(jtj_x, live & strong):  # JᵀJ again in float64 (compiled for this only)
+                        say(f"{best.label:40s} covariance in float64: float32 leaves a direction unresolved")
+                        jtj64, dxdu64 = precise_curvature(part, f["structure"], u)
+                        jtj_x = np.zeros_like(jtj)
+                        jtj_x[sub] = jtj64[sub] / np.outer(dxdu64[live], dxdu64[live])
+                        cov_l, bad = _covariance(jtj_x[sub], COVARIANCE_RCOND["float64"])
+                    else:  # among weak parameters only: float32 cannot tell, and the range scan judges them
+                        bad = np.zeros_like(bad)
                 cov_x[sub] = cov_l * s2
                 unresolved[live] = bad
             sd = np.sqrt(np.clip(np.diag(cov_x), 0.0, None))
@@ -1418,8 +1426,6 @@ def fit(
             pairs = [(labels[a], labels[b], float(corr[a, b])) for a in range(k) for b in range(a + 1, k)
                      if labels[a].split("[")[0] != labels[b].split("[")[0]]
             correlations = sorted(pairs, key=lambda t: -abs(t[2]))  # the top 5 are kept below
-            jtj = jtj_x
-            col_norm = np.sqrt(np.diag(jtj))
             judge = math.sqrt(max(s2, SIGNIFICANCE ** 2) / s2) if s2 > 0 else math.inf
             slices, i = {}, 0
             for name in part.free:
@@ -1433,10 +1439,9 @@ def fit(
                 # judged at no less than the SIGNIFICANCE level of residual: on noise-free data every
                 # parameter has a tiny standard error, also one that moves the images by < 0.1 % over its range
                 sdv = np.atleast_1d(std[name]) * judge
-                # linear screen (loose): moving it by half its range changes the relative residual by less than
-                # SIGNIFICANCE RMS; the range scan then decides by the largest change of any sample.  (The
-                # pseudo-inverse above gives a direction it cannot resolve zero variance instead.)
-                weak = np.all(col_norm[i:i + c] * 0.5 * width / math.sqrt(m) < SIGNIFICANCE)
+                # linear screen (loose, see _strong): the range scan then decides by the largest change of any
+                # sample
+                weak = not strong[i]
                 if weak and r_values is None:
                     r_values = residuals_of(values)
                 flat = np.any(sdv > 0.5 * width) or (weak and _flat_over_range(name, values, residuals_of,
@@ -1629,6 +1634,27 @@ def _covariance(jtj: np.ndarray, rcond: float) -> Tuple[np.ndarray, np.ndarray]:
     inv = (v[:, ok] / w[ok]) @ v[:, ok].T
     unresolved = np.any(np.abs(v[:, ~ok]) > LOADING, axis=1) if (~ok).any() else np.zeros(len(d), bool)
     return inv / np.outer(d, d), unresolved
+
+
+def _strong(partition: Partition, values: Mapping[str, Any], jtj_x: np.ndarray, m: int) -> np.ndarray:
+    """Per entry of u: whether its parameter passes the linear screen of the undetermined test (moving it by
+    half its range changes the relative residual by SIGNIFICANCE RMS or more, over m residuals; ``jtj_x``:
+    JᵀJ in parameter space)."""
+    col_norm = np.sqrt(np.clip(np.diag(jtj_x), 0.0, None))
+    out, i = [], 0
+    for name in partition.free:
+        c = PARAMETERS[name].channels
+        lo, hi = PARAMETERS[name].range
+        width = (hi - lo) if math.isfinite(hi) else max(1.0, abs(float(np.max(values[name]))))
+        out += [bool(np.any(col_norm[i:i + c] * 0.5 * width / math.sqrt(m) >= SIGNIFICANCE))] * c
+        i += c
+    return np.array(out, dtype=bool)
+
+
+def _unresolved_among(jtj_x: np.ndarray, keep: np.ndarray) -> bool:
+    """Whether float32's JᵀJ (parameter space) leaves a direction among the entries ``keep`` unresolved."""
+    sub = np.ix_(keep, keep)
+    return bool(keep.any()) and bool(_covariance(jtj_x[sub], COVARIANCE_RCOND["float32"])[1].any())
 
 
 def _flat_over_range(name: str, values: Mapping[str, Any], residuals_of, r_now: np.ndarray) -> bool:
