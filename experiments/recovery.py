@@ -196,7 +196,7 @@ def evaluate(name: str, noise: float, truth: Dict[str, Any], run: Dict[str, Any]
     if "error" in run:
         row.update(chosen="(failed)", structure_ok=False, relative_rmse=float("nan"), compile_s=float("nan"),
                    fit_s=float("nan"), converged=False, recovered=False, worst="", worst_error=float("inf"),
-                   out_of_tolerance=run["error"], parameters="")
+                   out_of_tolerance=run["error"], parameters="", se_count=0, se_within_2=0, se_within_3=0)
         return row
     doc = run["doc"]
     fit = doc["fit"]
@@ -221,6 +221,15 @@ def evaluate(name: str, noise: float, truth: Dict[str, Any], run: Dict[str, Any]
         if e / tolerance(n, noisy) > worst_err:
             worst, worst_err = n, e / tolerance(n, noisy)
     structure_ok = chosen == row["true_structure"]
+    # the errors in units of the fit's own standard errors (compared values that have one, right structure)
+    z: List[float] = []
+    for n in names if structure_ok else ():
+        se = fit.get("std_errors", {}).get(n)
+        if n in undetermined or se is None:
+            continue
+        e = np.abs(np.atleast_1d(value_of(fitted, n) - value_of(truth, n)))
+        z += [float(a / b) for a, b in zip(e, np.atleast_1d(np.asarray(se, dtype=float))) if b > 0]
+    row.update(se_count=len(z), se_within_2=sum(x <= 2.0 for x in z), se_within_3=sum(x <= 3.0 for x in z))
     row.update(chosen=chosen, structure_ok=structure_ok, relative_rmse=float(fit["metrics"]["relative_rmse"]),
                compile_s=float(fit.get("compile_time_s", float("nan"))), fit_s=float(fit.get("wall_time_s", float("nan"))),
                converged=bool(fit.get("converged")), recovered=structure_ok and not bad, worst=worst,
@@ -266,7 +275,11 @@ def summary(rows: List[Dict[str, Any]]) -> str:
             f"emission 2 %); structure right for {sum(r['structure_ok'] for r in sel)} of {len(sel)}; "
             f"converged {sum(r['converged'] for r in sel)} of {len(sel)}"
             + (f"; most often out of tolerance: {often}" if often else "")
-            + f"; compared parameters reported undetermined (not counted): {n_undet}.")
+            + f"; compared parameters reported undetermined (not counted): {n_undet}"
+            + (f"; errors in units of the fit's standard errors (each channel of a compared value that has one, "
+               f"structure right): {sum(int(r['se_within_2']) for r in sel)} of {sum(int(r['se_count']) for r in sel)} "
+               f"within 2, {sum(int(r['se_within_3']) for r in sel)} within 3 (nominal 95 % and 99.7 %)"
+               if noisy else "") + ".")
     walls = np.array([r["wall_s"] for r in rows])
     lines.append(f"* wall time per fit (fresh process, shared compilation cache): median {np.median(walls):.1f} s, "
                  f"max {walls.max():.1f} s, total {walls.sum():.0f} s for {len(rows)} fits.")

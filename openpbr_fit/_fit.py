@@ -228,10 +228,10 @@ class _Chunks:
         return self.join([np.asarray(o, dtype=float) for o in outs])
 
     def curvature(self, partition: Partition, structure: Structure, u):
-        """½‖r‖², JᵀJ and Jᵀr at u over every sample (summed over the chunks)."""
+        """½‖r‖², JᵀJ, Jᵀr and Jᵀdiag(r²)J at u over every sample (summed over the chunks)."""
         outs = [_curvature(p, u) for p in self.problems(partition, structure)]
-        return (sum(float(c) for c, _, _ in outs), np.sum([np.asarray(j, dtype=float) for _, j, _ in outs], axis=0),
-                np.sum([np.asarray(g, dtype=float) for _, _, g in outs], axis=0))
+        return (sum(float(o[0]) for o in outs),) + tuple(
+            np.sum([np.asarray(o[j], dtype=float) for o in outs], axis=0) for j in (1, 2, 3))
 
 
 @cached_jit
@@ -239,7 +239,7 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     """One solve of at most ``budget`` steps (a traced integer: ``lm`` only; the others run to
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
     (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None, the
-    residual vector at u, flattened).
+    residual vector at u, flattened, Jᵀdiag(r²)J at u or None).
     With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ and Jᵀr at u0 (its first step), which
     the fit's refine uses to sum the normal equations of any number of samples over chunks of one
     shape (the same executable as the search's)."""
@@ -247,24 +247,28 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
                 lambda_init=damping, box=problem.partition.box(u0.dtype))
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
         st = sol.stats
-        return sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"], st["residual"]
+        return (sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"], st["residual"],
+                st["meat"])
     r = jnp.ravel(problem(sol.value))
-    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping, None, r
+    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping, None, r, None
 
 
 def _summed_normal_equations(problems: Sequence[_Problem], u, solver: str, max_steps: int, rtol: float,
-                             atol: float, residuals: bool = False):
+                             atol: float, residuals: bool = False, meat: bool = False):
     """(½‖r‖², JᵀJ, Jᵀr) at u summed over ``problems`` (chunks of one shape), each from ``_run`` with a
     budget of one step: the same executable as the search's solve of that shape (``lm``).  ``residuals``:
-    also the list of every chunk's residuals (size, 3); otherwise they are dropped as they come."""
+    also the list of every chunk's residuals (size, 3); otherwise they are dropped as they come; ``meat``:
+    also the summed Jᵀdiag(r²)J (last)."""
     one, lam0 = device_array(1, np.int32), device_array(1e-3, u.dtype)
-    outs = [_run(p, u, one, lam0, solver, max_steps, rtol, atol)[:8 if residuals else 7]
-            for p in problems]  # all dispatched, then read
-    summed = (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4], dtype=float) for o in outs], axis=0),
-              np.sum([np.asarray(o[6], dtype=float) for o in outs], axis=0))
-    if not residuals:
-        return summed
-    return summed + ([np.asarray(o[7], dtype=float).reshape(-1, 3) for o in outs],)
+    keep = [1, 4, 6] + ([7] if residuals else []) + ([8] if meat else [])
+    outs = [[o[i] for i in keep] for o in (_run(p, u, one, lam0, solver, max_steps, rtol, atol) for p in problems)]
+    out = [sum(float(o[0]) for o in outs)] + [np.sum([np.asarray(o[j], dtype=float) for o in outs], axis=0)
+                                              for j in (1, 2)]
+    if residuals:
+        out.append([np.asarray(o[3], dtype=float).reshape(-1, 3) for o in outs])
+    if meat:
+        out.append(np.sum([np.asarray(o[-1], dtype=float) for o in outs], axis=0))
+    return tuple(out)
 
 
 def _stop_reason(result) -> str:
@@ -354,7 +358,7 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
     told the cost after every piece.
     """
     if solver != "lm":
-        u, cost, result, n, jtj, _, _, r = _run(problem, u0, device_array(max_steps + 1, np.int32),
+        u, cost, result, n, jtj, _, _, r, _ = _run(problem, u0, device_array(max_steps + 1, np.int32),
                                              device_array(damping, dtype), solver, max_steps, rtol, atol)
         on_cost(float(cost))
         return (u, float(cost), bool(result == optx.RESULTS.successful), int(n), jtj, damping, _stop_reason(result),
@@ -362,7 +366,7 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
     done, u, t0 = 0, u0, time.perf_counter()
     while True:
         budget = min(PROGRESS_STEPS if label else steps, steps - done)
-        u, cost, _, n, jtj, lam, _, r = _run(problem, u, device_array(budget, np.int32),
+        u, cost, _, n, jtj, lam, _, r, _ = _run(problem, u, device_array(budget, np.int32),
                                           device_array(damping, dtype), solver, max_steps, rtol, atol)
         done, cost, damping = done + int(n), float(cost), float(lam)
         on_cost(cost)
@@ -375,8 +379,8 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
 
 @cached_jit
 def _curvature(problem: _Problem, u):
-    _, cost, jtj, jtr, _ = _normal_equations(lambda y, a: (problem(y), None), u, None)
-    return cost, jtj, jtr
+    _, cost, jtj, jtr, meat, _ = _normal_equations(lambda y, a: (problem(y), None), u, None)
+    return cost, jtj, jtr, meat
 
 
 @cached_jit
@@ -1132,15 +1136,16 @@ def fit(
             problems = chunks.problems(fitted[key]["part"], fitted[key]["structure"])
             return lambda u: _summed_normal_equations(problems, u, solver, max_steps, tol_r, tol_a)
 
-        def precise_curvature(part: Partition, s: Structure, u) -> Tuple[np.ndarray, np.ndarray]:
-            """JᵀJ over every sample and dx/du at u, evaluated in float64 (for a covariance that float32 cannot
-            resolve; see COVARIANCE_RCOND)."""
+        def precise_curvature(part: Partition, s: Structure, u):
+            """½‖r‖², JᵀJ, Jᵀdiag(r²)J over every sample and dx/du at u, evaluated in float64 (for a
+            covariance that float32 cannot resolve; see COVARIANCE_RCOND)."""
             with jax.enable_x64(True):
                 ch = _Chunks({k: np.asarray(a) for k, a in columns.items()}, chunks.size,
                              lambda a: device_array(a, jnp.float64))
                 part64 = Partition(part.free, _as_dtype_values(part.frozen, jnp.float64))
                 u64 = device_array(np.asarray(u, dtype=float), jnp.float64)
-                return ch.curvature(part64, s, u64)[1], np.asarray(_dx_du(part64, u64), dtype=float)
+                cost, jtj, _, meat = ch.curvature(part64, s, u64)
+                return cost, jtj, meat, np.asarray(_dx_du(part64, u64), dtype=float)
 
         def unresolved_in_float32(part: Partition, u, jtj, values: Mapping[str, Any]) -> bool:
             """Whether float32's JᵀJ at u leaves a direction unresolved among the parameters that pass the
@@ -1161,7 +1166,7 @@ def fit(
                              lambda a: device_array(a, jnp.float64))
                 part64 = Partition(part.free, _as_dtype_values(part.frozen, jnp.float64))
                 u64 = device_array(np.asarray(u, dtype=float), jnp.float64)
-                y, cost, _, n, jtj, _, _ = solve_summed(lambda y_: ch.curvature(part64, s, y_), u64, m,
+                y, cost, _, n, jtj, _, _ = solve_summed(lambda y_: ch.curvature(part64, s, y_)[:3], u64, m,
                                                         steps=POLISH_STEPS, rtol=1e-10, box=part64.box(jnp.float64))
                 return np.asarray(y, dtype=float), cost, np.asarray(jtj, dtype=float), n
 
@@ -1375,14 +1380,19 @@ def fit(
                 values["emission_luminance"] = float(values["emission_luminance"]) * mx
                 values["emission_color"] = tuple(float(c) for c in col / mx)
 
-        # Gauss-Newton covariance in u, mapped to parameter space
-        if f["jtj"] is not None and (refined or not coarse):
-            cost_u, jtj = best.cost, np.asarray(f["jtj"], dtype=float)
-        elif f["jtj"] is not None:  # fitted on the subset only: its curvature scaled to all samples
-            cost_u, jtj = cost_of(values_of(key)), np.asarray(f["jtj"], dtype=float) * (m / m_search)
+        # the sandwich covariance (JᵀJ)⁻¹ Jᵀdiag(r²)J (JᵀJ)⁻¹ at u over every sample, mapped to parameter space:
+        # the residuals' variance differs between samples (a highlight's relative noise against the dim
+        # pixels' residuals, which the weight's floor keeps small), and one pooled variance σ²·(JᵀJ)⁻¹ would
+        # take the dim pixels' for the highlight's parameters
+        dxdu = None
+        if precise:
+            cost_u, jtj, meat, dxdu = precise_curvature(part, f["structure"], u)
+        elif solver == "lm":  # one evaluation per chunk by the search's own compiled solve
+            cost_u, jtj, _, meat = _summed_normal_equations(chunks.problems(part, f["structure"]), u, "lm", max_steps,
+                                                            tol_r, tol_a, meat=True)
         else:
-            cost_u, jtj, _ = chunks.curvature(part, f["structure"], u)
-        jtj = np.asarray(jtj, dtype=float)
+            cost_u, jtj, _, meat = chunks.curvature(part, f["structure"], u)
+        jtj, meat = np.asarray(jtj, dtype=float), np.asarray(meat, dtype=float)
         k = part.size
         dof = max(m - k, 1)
         s2 = 2.0 * float(cost_u) / dof
@@ -1391,7 +1401,7 @@ def fit(
         correlations: List[Tuple[str, str, float]] = []
         undetermined: Dict[str, str] = {}
         if k:
-            dxdu = np.asarray(_dx_du(part, u), dtype=float)
+            dxdu = np.asarray(_dx_du(part, u), dtype=float) if dxdu is None else dxdu
             # curvature in parameter space: J_x = J_u / (dx/du), well scaled even next to a bound
             live = (np.abs(dxdu) > 1e-30) & np.all(np.isfinite(jtj), axis=0)
             jtj_x = np.zeros_like(jtj)
@@ -1405,13 +1415,14 @@ def fit(
                 if dtype == "float32" and not precise:
                     if _unresolved_among(jtj_x, live & strong):  # JᵀJ again in float64 (compiled for this only)
                         say(f"{best.label:40s} covariance in float64: float32 leaves a direction unresolved")
-                        jtj64, dxdu64 = precise_curvature(part, f["structure"], u)
+                        _, jtj, meat, dxdu = precise_curvature(part, f["structure"], u)
                         jtj_x = np.zeros_like(jtj)
-                        jtj_x[sub] = jtj64[sub] / np.outer(dxdu64[live], dxdu64[live])
+                        jtj_x[sub] = jtj[sub] / np.outer(dxdu[live], dxdu[live])
                         cov_l, bad = _covariance(jtj_x[sub], COVARIANCE_RCOND["float64"])
                     else:  # among weak parameters only: float32 cannot tell, and the range scan judges them
                         bad = np.zeros_like(bad)
-                cov_x[sub] = cov_l * s2
+                meat_x = meat[sub] / np.outer(dxdu[live], dxdu[live])
+                cov_x[sub] = cov_l @ meat_x @ cov_l * (m / dof)  # (with the small-sample factor m / (m - k))
                 unresolved[live] = bad
             sd = np.sqrt(np.clip(np.diag(cov_x), 0.0, None))
             i = 0

@@ -362,10 +362,15 @@ def test_a_narrow_metal_highlight_gets_honest_standard_errors(noisy_copper):
     """At roughness 0.02 the highlights are a few pixels and F0 trades against the roughness (and the F82
     tint): JᵀJ's correlation form has an eigenvalue of about 1e-7, which float32 cannot resolve.  A
     pseudo-inverse cut relative to the roughness's curvature (10¹¹ times a colour's) gave base_color a
-    standard error of 3e-5 at an error of 0.1; and the float32 solve stopped partway along that direction."""
+    standard error of 3e-5 at an error of 0.1; and the float32 solve stopped partway along that direction.
+    The errors come from the highlights' few pixels, whose residuals' variance is about 50 times the mean
+    over every sample: the pooled σ²·(JᵀJ)⁻¹ put the truth 12 standard errors off, the sandwich 2."""
+    truth = opf.Material.load(Path(__file__).parent / "data" / "openpbr_spec" / "examples"
+                              / "open_pbr_copper.mtlx").parameters
     r = opf.fit(noisy_copper, structure="metal")
     se = np.asarray(r.std_errors["base_color"])
     assert np.all(se > 0.005), se
+    assert np.all(np.abs(np.subtract(r.parameters["base_color"], truth["base_color"])) <= 3.0 * se)
     strongest = {frozenset((a.split("[")[0], b.split("[")[0])) for a, b, c in r.correlations if abs(c) > 0.99}
     assert frozenset(("base_color", "specular_roughness")) in strongest, r.correlations
     # the float32 fit ends where a float64 fit does (its float64 polish), to a small part of its error
