@@ -1407,6 +1407,7 @@ def fit(
             jtj_x = np.zeros_like(jtj)
             jtj_x[np.ix_(live, live)] = jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live])
             cov_x = np.zeros_like(jtj)
+            pooled = np.zeros(k)  # σ²·diag((JᵀJ)⁻¹): the undetermined test's scale (below)
             unresolved = np.zeros(k, bool)
             strong = _strong(part, values, jtj_x, m)
             if live.any():
@@ -1423,6 +1424,7 @@ def fit(
                         bad = np.zeros_like(bad)
                 meat_x = meat[sub] / np.outer(dxdu[live], dxdu[live])
                 cov_x[sub] = cov_l @ meat_x @ cov_l * (m / dof)  # (with the small-sample factor m / (m - k))
+                pooled[live] = np.clip(np.diag(cov_l), 0.0, None) * s2
                 unresolved[live] = bad
             sd = np.sqrt(np.clip(np.diag(cov_x), 0.0, None))
             i = 0
@@ -1449,7 +1451,9 @@ def fit(
                 width = (hi - lo) if math.isfinite(hi) else max(1.0, abs(float(np.max(values[name]))))
                 # judged at no less than the SIGNIFICANCE level of residual: on noise-free data every
                 # parameter has a tiny standard error, also one that moves the images by < 0.1 % over its range
-                sdv = np.atleast_1d(std[name]) * judge
+                # (the pooled form: the test asks what residuals at that level would leave undetermined, while
+                # the sandwich's scale comes from where this fit's own residuals lie)
+                sdv = np.sqrt(pooled[i:i + c]) * judge
                 # linear screen (loose, see _strong): the range scan then decides by the largest change of any
                 # sample
                 weak = not strong[i]
