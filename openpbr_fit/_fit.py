@@ -43,8 +43,10 @@ are kept on disk by :mod:`openpbr_fit._aot` once :func:`openpbr_fit.enable_compi
 
 Parameters a reflection-only capture cannot determine are never invented: transmission,
 subsurface, opacity and the thin-walled flag keep their given (default) values and are
-reported as undetermined; free parameters whose Gauss–Newton standard error spans most of
-their range are reported likewise.
+reported as undetermined; free parameters whose Gauss–Newton standard error (at a residual of
+at least 0.1 %) spans most of their range, or that load on a combination of parameters that JᵀJ
+does not resolve, are reported likewise.  The standard errors given are the sandwich estimator's
+(see ``_covariance`` and the fit's covariance).
 """
 
 from __future__ import annotations
@@ -240,8 +242,8 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
     (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None, the
     residual vector at u, flattened, Jᵀdiag(r²)J at u or None).
-    With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ and Jᵀr at u0 (its first step), which
-    the fit's refine uses to sum the normal equations of any number of samples over chunks of one
+    With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ, Jᵀr and Jᵀdiag(r²)J at u0 (its first
+    step), which the fit's refine uses to sum the normal equations of any number of samples over chunks of one
     shape (the same executable as the search's)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype))
@@ -1136,39 +1138,42 @@ def fit(
             problems = chunks.problems(fitted[key]["part"], fitted[key]["structure"])
             return lambda u: _summed_normal_equations(problems, u, solver, max_steps, tol_r, tol_a)
 
+        float64_chunks: List[_Chunks] = []  # every sample as float64 chunks, built once when first needed
+
+        def in_float64(part: Partition, u):
+            """(every sample's float64 chunks, the partition with float64 frozen values, u in float64)."""
+            if not float64_chunks:
+                float64_chunks.append(_Chunks({k: np.asarray(a) for k, a in columns.items()}, chunks.size,
+                                              lambda a: device_array(a, jnp.float64)))
+            part64 = Partition(part.free, _as_dtype_values(part.frozen, jnp.float64))
+            return float64_chunks[0], part64, device_array(np.asarray(u, dtype=float), jnp.float64)
+
         def precise_curvature(part: Partition, s: Structure, u):
             """½‖r‖², JᵀJ, Jᵀdiag(r²)J over every sample and dx/du at u, evaluated in float64 (for a
             covariance that float32 cannot resolve; see COVARIANCE_RCOND)."""
             with jax.enable_x64(True):
-                ch = _Chunks({k: np.asarray(a) for k, a in columns.items()}, chunks.size,
-                             lambda a: device_array(a, jnp.float64))
-                part64 = Partition(part.free, _as_dtype_values(part.frozen, jnp.float64))
-                u64 = device_array(np.asarray(u, dtype=float), jnp.float64)
+                ch, part64, u64 = in_float64(part, u)
                 cost, jtj, _, meat = ch.curvature(part64, s, u64)
                 return cost, jtj, meat, np.asarray(_dx_du(part64, u64), dtype=float)
 
         def unresolved_in_float32(part: Partition, u, jtj, values: Mapping[str, Any]) -> bool:
-            """Whether float32's JᵀJ at u leaves a direction unresolved among the parameters that pass the
-            undetermined test's linear screen (see COVARIANCE_RCOND; the others, such as a base's lobe
-            hidden under a coat, are judged by the range scan)."""
-            dxdu = np.asarray(_dx_du(part, u), dtype=float)
-            jtj = np.asarray(jtj, dtype=float)
-            live = (np.abs(dxdu) > 1e-30) & np.all(np.isfinite(jtj), axis=0)
-            jtj_x = np.zeros_like(jtj)
-            jtj_x[np.ix_(live, live)] = jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live])
+            """Whether float32's JᵀJ at u (over every sample) leaves a direction unresolved among the parameters
+            that pass the undetermined test's linear screen (see COVARIANCE_RCOND; the others, such as a base's
+            lobe hidden under a coat, are judged by the range scan)."""
+            jtj_x, live = _in_parameter_space(np.asarray(jtj, dtype=float), np.asarray(_dx_du(part, u), dtype=float))
             return _unresolved_among(jtj_x, live & _strong(part, values, jtj_x, m))
 
         def polish(part: Partition, s: Structure, u):
-            """LM steps in float64 over every sample from u: (u, ½‖r‖², JᵀJ, steps).  Along a direction that
-            float32's JᵀJ cannot resolve its solve stops wherever its steps became too small to measure."""
+            """LM steps in float64 over every sample from u: (u, ½‖r‖² there, ½‖r‖² at the start, steps,
+            converged).  Along a direction that float32's JᵀJ cannot resolve, its solve stops wherever its steps
+            became too small to measure."""
             with jax.enable_x64(True):
-                ch = _Chunks({k: np.asarray(a) for k, a in columns.items()}, chunks.size,
-                             lambda a: device_array(a, jnp.float64))
-                part64 = Partition(part.free, _as_dtype_values(part.frozen, jnp.float64))
-                u64 = device_array(np.asarray(u, dtype=float), jnp.float64)
-                y, cost, _, n, jtj, _, _ = solve_summed(lambda y_: ch.curvature(part64, s, y_)[:3], u64, m,
-                                                        steps=POLISH_STEPS, rtol=1e-10, box=part64.box(jnp.float64))
-                return np.asarray(y, dtype=float), cost, np.asarray(jtj, dtype=float), n
+                ch, part64, u64 = in_float64(part, u)
+                normal = lambda y_: ch.curvature(part64, s, y_)[:3]  # noqa: E731
+                at0 = normal(u64)
+                y, cost, ok, n, _, _, _ = solve_summed(normal, u64, m, steps=POLISH_STEPS, rtol=1e-10,
+                                                       box=part64.box(jnp.float64), at_y0=at0)
+                return np.asarray(y, dtype=float), cost, float(at0[0]), n, ok
 
         def refine_summed(key, cand: Candidate, at_u=None) -> Candidate:
             """The chosen structure's ``lm`` solve on every sample, from the search's optimum (``at_u``: the
@@ -1317,18 +1322,22 @@ def fit(
         ready.result()
         f = fitted[key]
         part, u = f["part"], f["u"]
-        precise = False  # JᵀJ from float64
-        if dtype == "float32" and solver == "lm" and f["jtj"] is not None and part.size and unresolved_in_float32(
-                part, u, f["jtj"], values_of(key)):
+        precise = False  # the covariance from float64's JᵀJ
+        # (f["jtj"] is over every sample once refined, else over the search's subset)
+        jtj_all = None if f["jtj"] is None else np.asarray(f["jtj"], dtype=float) * (1.0 if refined or not coarse
+                                                                                       else m / m_search)
+        if dtype == "float32" and solver == "lm" and jtj_all is not None and part.size and unresolved_in_float32(
+                part, u, jtj_all, values_of(key)):
             tp = time.perf_counter()
-            u64, cost64, jtj64, n64 = polish(part, f["structure"], u)
-            if math.isfinite(cost64) and cost64 <= best.cost * (1.0 + 1e-6):
+            u64, cost64, cost_start, n64, ok64 = polish(part, f["structure"], u)
+            precise = True
+            if math.isfinite(cost64) and cost64 <= cost_start:
                 u = device_array(u64, jdt)
-                fitted[key] = f = dict(f, u=u, jtj=jtj64)
+                fitted[key] = f = dict(f, u=u)
                 best = dataclasses.replace(best, cost=cost64, iterations=best.iterations + n64)
-                precise = True
+                history.append((time.perf_counter() - t_start, cost64, best.label + " (float64)"))
                 say(f"{best.label + ' (float64)':40s} cost {cost64:.4g}  {n64} steps  "
-                    f"{time.perf_counter() - tp:.1f} s")
+                    f"{time.perf_counter() - tp:.1f} s" + ("" if ok64 else "  (not converged)"))
         values = values_of(key)
         warnings_out: List[str] = []
 
@@ -1403,28 +1412,26 @@ def fit(
         if k:
             dxdu = np.asarray(_dx_du(part, u), dtype=float) if dxdu is None else dxdu
             # curvature in parameter space: J_x = J_u / (dx/du), well scaled even next to a bound
-            live = (np.abs(dxdu) > 1e-30) & np.all(np.isfinite(jtj), axis=0)
-            jtj_x = np.zeros_like(jtj)
-            jtj_x[np.ix_(live, live)] = jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live])
+            jtj_x, live = _in_parameter_space(jtj, dxdu)
             cov_x = np.zeros_like(jtj)
-            pooled = np.zeros(k)  # σ²·diag((JᵀJ)⁻¹): the undetermined test's scale (below)
-            unresolved = np.zeros(k, bool)
+            pooled = np.zeros(k)  # diag((JᵀJ)⁻¹): the undetermined test's scale (below)
+            unresolved = np.zeros(k, bool)  # on a direction that JᵀJ does not resolve
+            cut_weak = np.zeros(k, bool)  # ... of float32 among weak parameters only: for the range scan
             strong = _strong(part, values, jtj_x, m)
             if live.any():
                 sub = np.ix_(live, live)
                 cov_l, bad = _covariance(jtj_x[sub], COVARIANCE_RCOND["float64" if precise else dtype])
-                if dtype == "float32" and not precise:
+                if dtype == "float32" and not precise and bad.any():
                     if _unresolved_among(jtj_x, live & strong):  # JᵀJ again in float64 (compiled for this only)
                         say(f"{best.label:40s} covariance in float64: float32 leaves a direction unresolved")
                         _, jtj, meat, dxdu = precise_curvature(part, f["structure"], u)
-                        jtj_x = np.zeros_like(jtj)
-                        jtj_x[sub] = jtj[sub] / np.outer(dxdu[live], dxdu[live])
+                        jtj_x, _ = _in_parameter_space(jtj, dxdu, live)
                         cov_l, bad = _covariance(jtj_x[sub], COVARIANCE_RCOND["float64"])
                     else:  # among weak parameters only: float32 cannot tell, and the range scan judges them
-                        bad = np.zeros_like(bad)
-                meat_x = meat[sub] / np.outer(dxdu[live], dxdu[live])
-                cov_x[sub] = cov_l @ meat_x @ cov_l * (m / dof)  # (with the small-sample factor m / (m - k))
-                pooled[live] = np.clip(np.diag(cov_l), 0.0, None) * s2
+                        cut_weak[live], bad = bad, np.zeros_like(bad)
+                meat_x, _ = _in_parameter_space(meat, dxdu, live)
+                cov_x[sub] = cov_l @ meat_x[sub] @ cov_l * (m / dof)  # (with the small-sample factor m / (m - k))
+                pooled[live] = np.clip(np.diag(cov_l), 0.0, None)
                 unresolved[live] = bad
             sd = np.sqrt(np.clip(np.diag(cov_x), 0.0, None))
             i = 0
@@ -1439,7 +1446,6 @@ def fit(
             pairs = [(labels[a], labels[b], float(corr[a, b])) for a in range(k) for b in range(a + 1, k)
                      if labels[a].split("[")[0] != labels[b].split("[")[0]]
             correlations = sorted(pairs, key=lambda t: -abs(t[2]))  # the top 5 are kept below
-            judge = math.sqrt(max(s2, SIGNIFICANCE ** 2) / s2) if s2 > 0 else math.inf
             slices, i = {}, 0
             for name in part.free:
                 slices[name] = slice(i, i + PARAMETERS[name].channels)
@@ -1453,7 +1459,7 @@ def fit(
                 # parameter has a tiny standard error, also one that moves the images by < 0.1 % over its range
                 # (the pooled form: the test asks what residuals at that level would leave undetermined, while
                 # the sandwich's scale comes from where this fit's own residuals lie)
-                sdv = np.sqrt(pooled[i:i + c]) * judge
+                sdv = np.sqrt(pooled[i:i + c] * max(s2, SIGNIFICANCE ** 2))
                 # linear screen (loose, see _strong): the range scan then decides by the largest change of any
                 # sample
                 weak = not strong[i]
@@ -1471,8 +1477,10 @@ def fit(
                     if flat:  # ... and moving it off the bound would barely change the images
                         undetermined[name] = "on its bound, where the data barely constrain it"
                 elif flat:
-                    undetermined[name] = ("the data barely constrain it (its standard error spans its range, "
-                                          "or its whole range changes no pixel by 0.1 %)")
+                    undetermined[name] = ("the data barely constrain it (its standard error at a residual of "
+                                          "0.1 % spans its range, or its whole range changes no pixel by 0.1 %)")
+                elif cut_weak[i:i + c].any():
+                    std[name] = None  # on a direction float32 cannot resolve: its uncertainty is not known
                 i += c
         for n in NUMERIC_PARAMETERS:
             if n.startswith(UNOBSERVABLE_PREFIXES) and n in f["frozen_why"] and n not in disabled(
@@ -1490,9 +1498,11 @@ def fit(
             values[name] = start[name]
             std.pop(name, None)
             undetermined.pop(name, None)
-        # (pairs with a parameter on its bound left out too: its uncertainty is one-sided)
+        # (pairs with a parameter on its bound left out too: its uncertainty is one-sided; and those with one
+        # whose standard error is not known)
+        unknown = {n for n in part.free if std.get(n) is None}
         correlations = [c for c in correlations
-                        if not {c[0].split("[")[0], c[1].split("[")[0]} & (off | at_bound)][:5]
+                        if not {c[0].split("[")[0], c[1].split("[")[0]} & (off | at_bound | unknown)][:5]
         for name in undetermined:
             if name in free_out:
                 warnings_out.append(f"{name} is undetermined by these data")
@@ -1630,9 +1640,9 @@ COVARIANCE_RCOND = {"float32": 1e-5, "float64": 1e-12}
 dtype's precision.  (A copper capture at roughness 0.02 with 1 % noise has one at 2.1e-7 in float64,
 1.0e-7 from float32's JᵀJ: its F0 trades against its roughness and F82 tint.)"""
 LOADING = 0.1
+"""A parameter takes part in an unresolved direction when its component of the (unit) eigenvector exceeds this."""
 POLISH_STEPS = 100
 """float64 LM steps, at most, of a float32 fit whose JᵀJ leaves a direction unresolved (see the fit's polish)."""
-"""A parameter takes part in an unresolved direction when its share of the (unit) eigenvector exceeds this."""
 
 
 def _covariance(jtj: np.ndarray, rcond: float) -> Tuple[np.ndarray, np.ndarray]:
@@ -1664,6 +1674,16 @@ def _strong(partition: Partition, values: Mapping[str, Any], jtj_x: np.ndarray, 
         out += [bool(np.any(col_norm[i:i + c] * 0.5 * width / math.sqrt(m) >= SIGNIFICANCE))] * c
         i += c
     return np.array(out, dtype=bool)
+
+
+def _in_parameter_space(jtj: np.ndarray, dxdu: np.ndarray, live: Optional[np.ndarray] = None):
+    """(JᵀJ-like matrix in parameter space, the entries ``live`` that can be mapped: dx/du > 0 and finite):
+    A_x = A_u / (dx/du ⊗ dx/du), zero elsewhere."""
+    if live is None:
+        live = (np.abs(dxdu) > 1e-30) & np.all(np.isfinite(jtj), axis=0)
+    out = np.zeros_like(jtj)
+    out[np.ix_(live, live)] = jtj[np.ix_(live, live)] / np.outer(dxdu[live], dxdu[live])
+    return out, live
 
 
 def _unresolved_among(jtj_x: np.ndarray, keep: np.ndarray) -> bool:

@@ -17,8 +17,9 @@
   ``Jᵀr`` vanishes, or when λ has grown past ``lambda_max`` (no descent direction is left at this
   precision).
 
-The solution's ``stats`` hold the last accepted point's cost, ``JᵀJ``, ``Jᵀr``, damping and residual
-vector (flattened; the fit's structure search tests it for spatial whiteness).
+The solution's ``stats`` hold the last accepted point's cost, ``JᵀJ``, ``Jᵀr``, ``Jᵀdiag(r²)J`` (for the
+fit's sandwich covariance), damping and residual vector (flattened; the fit's structure search tests it
+for spatial whiteness).
 
 Its arithmetic is a pair of pure functions (:func:`lm_proposal`, :func:`lm_judgement`), which
 :func:`solve_summed` also drives from the host for normal equations summed over sample chunks.
@@ -61,7 +62,7 @@ class _LMState(eqx.Module):
 
 def _normal_equations(fn, y, args):
     """r, ½‖r‖², JᵀJ, Jᵀr, Jᵀdiag(r²)J and aux at y (r flattened to one vector), from one forward-mode pass
-    (the fourth is the middle of the sandwich covariance (JᵀJ)⁻¹ Jᵀdiag(r²)J (JᵀJ)⁻¹, which holds where the
+    (the fifth is the middle of the sandwich covariance (JᵀJ)⁻¹ Jᵀdiag(r²)J (JᵀJ)⁻¹, which holds where the
     residuals' variance differs between samples).
 
     The residual and the dense Jacobian come out of the same vmapped ``jvp`` (the primal is
