@@ -230,10 +230,24 @@ class _Chunks:
         return self.join([np.asarray(o, dtype=float) for o in outs])
 
     def curvature(self, partition: Partition, structure: Structure, u):
-        """½‖r‖², JᵀJ, Jᵀr and Jᵀdiag(r²)J at u over every sample (summed over the chunks)."""
-        outs = [_curvature(p, u) for p in self.problems(partition, structure)]
-        return (sum(float(o[0]) for o in outs),) + tuple(
-            np.sum([np.asarray(o[j], dtype=float) for o in outs], axis=0) for j in (1, 2, 3))
+        """½‖r‖², JᵀJ and Jᵀr at u over every sample (summed over the chunks), and each chunk's residuals
+        (size, 3)."""
+        return _summed_curvature(self.problems(partition, structure), u)
+
+
+def _summed_curvature(problems: Sequence[_Problem], u):
+    """(½‖r‖², JᵀJ, Jᵀr) at u summed over ``problems`` by :func:`_curvature`, and each one's residuals (size, 3)."""
+    outs = [_curvature(p, u) for p in problems]  # all dispatched, then read
+    return (sum(float(o[0]) for o in outs),) + tuple(
+        np.sum([np.asarray(o[j], dtype=float) for o in outs], axis=0) for j in (1, 2)) + (
+        [np.asarray(o[3], dtype=float).reshape(-1, 3) for o in outs],)
+
+
+def _residual_weighted(problems: Sequence[_Problem], residuals: Sequence[np.ndarray], host: Callable) -> List[_Problem]:
+    """The problems with each residual's weight multiplied by |r| (its value at the fitted u): their JᵀJ is
+    Jᵀdiag(r²)J, the middle of the sandwich covariance, from the same compiled functions (the weights are data)."""
+    return [eqx.tree_at(lambda q: q.weight, p, host(np.asarray(p.weight, dtype=float) * np.abs(r)))
+            for p, r in zip(problems, residuals)]
 
 
 @cached_jit
@@ -241,36 +255,32 @@ def _run(problem: _Problem, u0, budget, damping, solver: str, max_steps: int, rt
     """One solve of at most ``budget`` steps (a traced integer: ``lm`` only; the others run to
     ``max_steps``) from the initial damping ``damping`` (traced; ``lm`` only); returns
     (u, cost, the optimistix result, steps, JᵀJ at u or None, final damping, Jᵀr at u or None, the
-    residual vector at u, flattened, Jᵀdiag(r²)J at u or None).
-    With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ, Jᵀr and Jᵀdiag(r²)J at u0 (its first
-    step), which the fit's refine uses to sum the normal equations of any number of samples over chunks of one
+    residual vector at u, flattened).
+    With ``budget`` 1 the ``lm`` solve only evaluates ½‖r‖², JᵀJ and Jᵀr at u0 (its first step), which
+    the fit's refine uses to sum the normal equations of any number of samples over chunks of one
     shape (the same executable as the search's)."""
     sol = solve(problem, u0, solver=solver, max_steps=max_steps, rtol=rtol, atol=atol, step_budget=budget,
                 lambda_init=damping, box=problem.partition.box(u0.dtype))
     if solver == "lm":  # the solver's own state holds the cost, JᵀJ and damping of its last accepted point
         st = sol.stats
-        return (sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"], st["residual"],
-                st["meat"])
+        return sol.value, st["cost"], sol.result, st["num_steps"], st["jtj"], st["lambda"], st["jtr"], st["residual"]
     r = jnp.ravel(problem(sol.value))
-    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping, None, r, None
+    return sol.value, 0.5 * jnp.sum(r * r), sol.result, sol.stats["num_steps"], None, damping, None, r
 
 
 def _summed_normal_equations(problems: Sequence[_Problem], u, solver: str, max_steps: int, rtol: float,
-                             atol: float, residuals: bool = False, meat: bool = False):
+                             atol: float, residuals: bool = False):
     """(½‖r‖², JᵀJ, Jᵀr) at u summed over ``problems`` (chunks of one shape), each from ``_run`` with a
     budget of one step: the same executable as the search's solve of that shape (``lm``).  ``residuals``:
-    also the list of every chunk's residuals (size, 3); otherwise they are dropped as they come; ``meat``:
-    also the summed Jᵀdiag(r²)J (last)."""
+    also the list of every chunk's residuals (size, 3); otherwise they are dropped as they come."""
     one, lam0 = device_array(1, np.int32), device_array(1e-3, u.dtype)
-    keep = [1, 4, 6] + ([7] if residuals else []) + ([8] if meat else [])
-    outs = [[o[i] for i in keep] for o in (_run(p, u, one, lam0, solver, max_steps, rtol, atol) for p in problems)]
-    out = [sum(float(o[0]) for o in outs)] + [np.sum([np.asarray(o[j], dtype=float) for o in outs], axis=0)
-                                              for j in (1, 2)]
-    if residuals:
-        out.append([np.asarray(o[3], dtype=float).reshape(-1, 3) for o in outs])
-    if meat:
-        out.append(np.sum([np.asarray(o[-1], dtype=float) for o in outs], axis=0))
-    return tuple(out)
+    outs = [_run(p, u, one, lam0, solver, max_steps, rtol, atol)[:8 if residuals else 7]
+            for p in problems]  # all dispatched, then read
+    summed = (sum(float(o[1]) for o in outs), np.sum([np.asarray(o[4], dtype=float) for o in outs], axis=0),
+              np.sum([np.asarray(o[6], dtype=float) for o in outs], axis=0))
+    if not residuals:
+        return summed
+    return summed + ([np.asarray(o[7], dtype=float).reshape(-1, 3) for o in outs],)
 
 
 def _stop_reason(result) -> str:
@@ -360,16 +370,16 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
     told the cost after every piece.
     """
     if solver != "lm":
-        u, cost, result, n, jtj, _, _, r, _ = _run(problem, u0, device_array(max_steps + 1, np.int32),
-                                             device_array(damping, dtype), solver, max_steps, rtol, atol)
+        u, cost, result, n, jtj, _, _, r = _run(problem, u0, device_array(max_steps + 1, np.int32),
+                                                device_array(damping, dtype), solver, max_steps, rtol, atol)
         on_cost(float(cost))
         return (u, float(cost), bool(result == optx.RESULTS.successful), int(n), jtj, damping, _stop_reason(result),
                 r)
     done, u, t0 = 0, u0, time.perf_counter()
     while True:
         budget = min(PROGRESS_STEPS if label else steps, steps - done)
-        u, cost, _, n, jtj, lam, _, r, _ = _run(problem, u, device_array(budget, np.int32),
-                                          device_array(damping, dtype), solver, max_steps, rtol, atol)
+        u, cost, _, n, jtj, lam, _, r = _run(problem, u, device_array(budget, np.int32),
+                                             device_array(damping, dtype), solver, max_steps, rtol, atol)
         done, cost, damping = done + int(n), float(cost), float(lam)
         on_cost(cost)
         finished = int(n) < budget
@@ -381,8 +391,8 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
 
 @cached_jit
 def _curvature(problem: _Problem, u):
-    _, cost, jtj, jtr, meat, _ = _normal_equations(lambda y, a: (problem(y), None), u, None)
-    return cost, jtj, jtr, meat
+    r, cost, jtj, jtr, _ = _normal_equations(lambda y, a: (problem(y), None), u, None)
+    return cost, jtj, jtr, r
 
 
 @cached_jit
@@ -1153,7 +1163,10 @@ def fit(
             covariance that float32 cannot resolve; see COVARIANCE_RCOND)."""
             with jax.enable_x64(True):
                 ch, part64, u64 = in_float64(part, u)
-                cost, jtj, _, meat = ch.curvature(part64, s, u64)
+                problems = ch.problems(part64, s)
+                cost, jtj, _, rs = _summed_curvature(problems, u64)
+                meat = _summed_curvature(_residual_weighted(problems, rs, lambda a: device_array(a, jnp.float64)),
+                                         u64)[1]
                 return cost, jtj, meat, np.asarray(_dx_du(part64, u64), dtype=float)
 
         def unresolved_in_float32(part: Partition, u, jtj, values: Mapping[str, Any]) -> bool:
@@ -1396,11 +1409,14 @@ def fit(
         dxdu = None
         if precise:
             cost_u, jtj, meat, dxdu = precise_curvature(part, f["structure"], u)
-        elif solver == "lm":  # one evaluation per chunk by the search's own compiled solve
-            cost_u, jtj, _, meat = _summed_normal_equations(chunks.problems(part, f["structure"]), u, "lm", max_steps,
-                                                            tol_r, tol_a, meat=True)
+        elif solver == "lm":  # one evaluation per chunk by the search's own compiled solve, twice
+            problems = chunks.problems(part, f["structure"])
+            cost_u, jtj, _, rs = _summed_normal_equations(problems, u, "lm", max_steps, tol_r, tol_a, residuals=True)
+            meat = _summed_normal_equations(_residual_weighted(problems, rs, host), u, "lm", max_steps, tol_r, tol_a)[1]
         else:
-            cost_u, jtj, _, meat = chunks.curvature(part, f["structure"], u)
+            problems = chunks.problems(part, f["structure"])
+            cost_u, jtj, _, rs = _summed_curvature(problems, u)
+            meat = _summed_curvature(_residual_weighted(problems, rs, host), u)[1]
         jtj, meat = np.asarray(jtj, dtype=float), np.asarray(meat, dtype=float)
         k = part.size
         dof = max(m - k, 1)

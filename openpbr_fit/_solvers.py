@@ -17,9 +17,8 @@
   ``Jᵀr`` vanishes, or when λ has grown past ``lambda_max`` (no descent direction is left at this
   precision).
 
-The solution's ``stats`` hold the last accepted point's cost, ``JᵀJ``, ``Jᵀr``, ``Jᵀdiag(r²)J`` (for the
-fit's sandwich covariance), damping and residual vector (flattened; the fit's structure search tests it
-for spatial whiteness).
+The solution's ``stats`` hold the last accepted point's cost, ``JᵀJ``, ``Jᵀr``, damping and residual
+vector (flattened; the fit's structure search tests it for spatial whiteness).
 
 Its arithmetic is a pair of pure functions (:func:`lm_proposal`, :func:`lm_judgement`), which
 :func:`solve_summed` also drives from the host for normal equations summed over sample chunks.
@@ -56,14 +55,11 @@ class _LMState(eqx.Module):
     num_steps: Int[Array, ""]
     num_accepted: Int[Array, ""]
     residual: Float[Array, " m"]
-    meat: Float[Array, "p p"]
     aux: Any
 
 
 def _normal_equations(fn, y, args):
-    """r, ½‖r‖², JᵀJ, Jᵀr, Jᵀdiag(r²)J and aux at y (r flattened to one vector), from one forward-mode pass
-    (the fifth is the middle of the sandwich covariance (JᵀJ)⁻¹ Jᵀdiag(r²)J (JᵀJ)⁻¹, which holds where the
-    residuals' variance differs between samples).
+    """r, ½‖r‖², JᵀJ, Jᵀr and aux at y (r flattened to one vector), from one forward-mode pass.
 
     The residual and the dense Jacobian come out of the same vmapped ``jvp`` (the primal is
     shared), so the model is traced once for both.
@@ -79,8 +75,7 @@ def _normal_equations(fn, y, args):
     jac_t, r = jax.lax.optimization_barrier((jac_t, r))
     jtj = jac_t @ jac_t.T
     jtr = jac_t @ r
-    meat = (jac_t * (r * r)[None, :]) @ jac_t.T
-    return r, 0.5 * jnp.sum(r * r), jtj, jtr, meat, aux
+    return r, 0.5 * jnp.sum(r * r), jtj, jtr, aux
 
 
 DIAG_FLOOR = 1e-12
@@ -179,7 +174,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             cost=jnp.asarray(jnp.inf, dtype), jtj=jnp.zeros((p, p), dtype), jtr=jnp.zeros((p,), dtype),
             lam=jnp.asarray((options or {}).get("lambda_init", self.lambda_init), dtype), nu=jnp.asarray(2.0, dtype),
             terminate=jnp.array(False), num_steps=jnp.array(0), num_accepted=jnp.array(0),
-            residual=jnp.zeros((m,), dtype), meat=jnp.zeros((p, p), dtype), aux=aux,
+            residual=jnp.zeros((m,), dtype), aux=aux,
         )
 
     def step(self, fn, y, args, options, state: _LMState, tags):
@@ -188,7 +183,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         first = ~jnp.isfinite(state.cost)
         # One forward-mode pass gives the trial residual and its Jacobian; on a rejected step the
         # Jacobian is wasted, which is rare with Nielsen's damping and keeps a single trace.
-        r_try, cost_try, jtj_try, jtr_try, meat_try, aux_try = _normal_equations(fn, y_try, args)
+        r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations(fn, y_try, args)
         accept, lam, nu, terminate = lm_judgement(
             first, chol_ok, delta, state.cost, state.jtj, state.jtr, cost_try, jtr_try, state.lam, state.nu,
             r_try.shape[0], rtol=self.rtol, gtol=self.gtol, lambda_max=self.lambda_max,
@@ -198,7 +193,6 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             cost=pick(cost_try, state.cost), jtj=pick(jtj_try, state.jtj), jtr=pick(jtr_try, state.jtr), lam=lam,
             nu=nu, terminate=terminate, num_steps=state.num_steps + 1,
             num_accepted=state.num_accepted + jnp.where(accept, 1, 0), residual=pick(r_try, state.residual),
-            meat=pick(meat_try, state.meat),
             aux=jax.tree_util.tree_map(pick, aux_try, state.aux),
         )
         return pick(y_try, y), state, state.aux
@@ -212,7 +206,7 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def postprocess(self, fn, y, aux, args, options, state: _LMState, tags, result):
         return y, aux, {"num_accepted": state.num_accepted, "cost": state.cost, "lambda": state.lam,
-                        "jtj": state.jtj, "jtr": state.jtr, "residual": state.residual, "meat": state.meat}
+                        "jtj": state.jtj, "jtr": state.jtr, "residual": state.residual}
 
 
 _RANK_SAFE = lx.AutoLinearSolver(well_posed=False)

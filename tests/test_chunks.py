@@ -50,17 +50,17 @@ def test_chunks_cover_every_sample_once(problem_parts):
         np.testing.assert_allclose(chunks.predict(part, whole.structure, values),
                                    np.asarray(whole.predict(values)), rtol=1e-12, atol=1e-15)
         # summed normal equations = the one-pass ones
-        r, cost, jtj, jtr, meat, _ = _solvers._normal_equations(lambda y, a: (whole(y), None), u, None)
-        cost_c, jtj_c, jtr_c, meat_c = chunks.curvature(part, whole.structure, u)
+        r, cost, jtj, jtr, _ = _solvers._normal_equations(lambda y, a: (whole(y), None), u, None)
+        cost_c, jtj_c, jtr_c, rs = chunks.curvature(part, whole.structure, u)
         assert float(cost) > 0
         np.testing.assert_allclose(cost_c, float(cost), rtol=1e-10)
         np.testing.assert_allclose(jtj_c, np.asarray(jtj), rtol=1e-10, atol=1e-14)
         np.testing.assert_allclose(jtr_c, np.asarray(jtr), rtol=1e-10, atol=1e-14)
-        np.testing.assert_allclose(meat_c, np.asarray(meat), rtol=1e-10, atol=1e-14)
-        # the sandwich's middle is Jᵀ diag(r²) J
+        # the sandwich's middle Jᵀ diag(r²) J: JᵀJ of the chunks with their weights times |r|
+        meat_c = _fit._summed_curvature(_fit._residual_weighted(chunks.problems(part, whole.structure), rs,
+                                                                lambda a: device_array(a, np.float64)), u)[1]
         jac = np.asarray(jax.jacfwd(lambda y: jnp.ravel(whole(y)))(u))
-        np.testing.assert_allclose(np.asarray(meat), (jac * np.asarray(r)[:, None] ** 2).T @ jac, rtol=1e-9,
-                                   atol=1e-14)
+        np.testing.assert_allclose(meat_c, (jac * np.asarray(r)[:, None] ** 2).T @ jac, rtol=1e-9, atol=1e-14)
 
 
 def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
@@ -81,7 +81,7 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
         # when the relative-decrease test passes)
         for steps in (3, 6):
             u_h, cost_h, ok_h, n_h, jtj_h, _, _ = _solvers.solve_summed(normal, u0, m, steps=steps, rtol=1e-9, box=box)
-            u_t, cost_t, _, n_t, jtj_t, _, _, _, _ = _fit._run(whole, u0, device_array(steps, np.int32), lam0, "lm", 100,
+            u_t, cost_t, _, n_t, jtj_t, _, _, _ = _fit._run(whole, u0, device_array(steps, np.int32), lam0, "lm", 100,
                                                          1e-9, 1e-10)
             assert n_h == int(n_t)
             np.testing.assert_allclose(np.asarray(u_h), np.asarray(u_t), rtol=1e-8, atol=1e-10)
