@@ -1407,14 +1407,13 @@ def fit(
         # pixels' residuals, which the weight's floor keeps small), and one pooled variance σ²·(JᵀJ)⁻¹ would
         # take the dim pixels' for the highlight's parameters
         dxdu = None
+        problems = chunks.problems(part, f["structure"])
         if precise:
             cost_u, jtj, meat, dxdu = precise_curvature(part, f["structure"], u)
         elif solver == "lm":  # one evaluation per chunk by the search's own compiled solve, twice
-            problems = chunks.problems(part, f["structure"])
             cost_u, jtj, _, rs = _summed_normal_equations(problems, u, "lm", max_steps, tol_r, tol_a, residuals=True)
             meat = _summed_normal_equations(_residual_weighted(problems, rs, host), u, "lm", max_steps, tol_r, tol_a)[1]
         else:
-            problems = chunks.problems(part, f["structure"])
             cost_u, jtj, _, rs = _summed_curvature(problems, u)
             meat = _summed_curvature(_residual_weighted(problems, rs, host), u)[1]
         jtj, meat = np.asarray(jtj, dtype=float), np.asarray(meat, dtype=float)
@@ -1469,8 +1468,7 @@ def fit(
             i = 0
             for name in part.free:
                 c = PARAMETERS[name].channels
-                lo, hi = PARAMETERS[name].range
-                width = (hi - lo) if math.isfinite(hi) else max(1.0, abs(float(np.max(values[name]))))
+                width = _width(name, values)
                 # judged at no less than the SIGNIFICANCE level of residual: on noise-free data every
                 # parameter has a tiny standard error, also one that moves the images by < 0.1 % over its range
                 # (the pooled form: the test asks what residuals at that level would leave undetermined, while
@@ -1677,6 +1675,13 @@ def _covariance(jtj: np.ndarray, rcond: float) -> Tuple[np.ndarray, np.ndarray]:
     return inv / np.outer(d, d), unresolved
 
 
+def _width(name: str, values: Mapping[str, Any]) -> float:
+    """The span the undetermined test measures a parameter against: its range, or its magnitude (at least 1)
+    where the range is open above."""
+    lo, hi = PARAMETERS[name].range
+    return (hi - lo) if math.isfinite(hi) else max(1.0, abs(float(np.max(values[name]))))
+
+
 def _strong(partition: Partition, values: Mapping[str, Any], jtj_x: np.ndarray, m: int) -> np.ndarray:
     """Per entry of u: whether its parameter passes the linear screen of the undetermined test (moving it by
     half its range changes the relative residual by SIGNIFICANCE RMS or more, over m residuals; ``jtj_x``:
@@ -1685,9 +1690,7 @@ def _strong(partition: Partition, values: Mapping[str, Any], jtj_x: np.ndarray, 
     out, i = [], 0
     for name in partition.free:
         c = PARAMETERS[name].channels
-        lo, hi = PARAMETERS[name].range
-        width = (hi - lo) if math.isfinite(hi) else max(1.0, abs(float(np.max(values[name]))))
-        out += [bool(np.any(col_norm[i:i + c] * 0.5 * width / math.sqrt(m) >= SIGNIFICANCE))] * c
+        out += [bool(np.any(col_norm[i:i + c] * 0.5 * _width(name, values) / math.sqrt(m) >= SIGNIFICANCE))] * c
         i += c
     return np.array(out, dtype=bool)
 
