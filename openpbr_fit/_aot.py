@@ -33,6 +33,7 @@ import secrets
 import tempfile
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Dict, Optional
@@ -248,6 +249,7 @@ class CachedJit:
         self._memory: Dict[str, _Entry] = {}
         self._keys: Dict[tuple, Optional[str]] = {}
         self._lock = threading.Lock()
+        self._pending: Dict[str, threading.Event] = {}
         functools.update_wrapper(self, fn)
 
     def _jitted(self, *args, **kwargs):
@@ -375,6 +377,11 @@ class CachedJit:
             return self._jitted(*args, **kwargs)
         with self._lock:
             entry = self._memory.get(key)
+            pending = self._pending.get(key) if entry is None else None
+        if pending is not None:  # being built by :meth:`prepare` in another thread: not built twice
+            pending.wait()
+            with self._lock:
+                entry = self._memory.get(key)
         if entry is None:
             path = store / f"{key}.exe"
             entry = self._load(path, len(leaves)) if path.exists() else None
@@ -395,6 +402,54 @@ class CachedJit:
             outs = entry.compiled(*leaves)
         return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
                                       is_leaf=lambda x: isinstance(x, _Slot))
+
+
+    def prepare(self, *args, **kwargs) -> None:
+        """Builds and stores the executable that a call with these arguments would run, without running it,
+        unless it is in memory or on disk already (a call loads it in milliseconds) or no store is enabled.
+        A call with the same key from another thread meanwhile waits for this build instead of building
+        it too.  Raises :class:`Cancelled` as a call would."""
+        store = _FOLDER
+        if store is None:
+            return
+        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
+        leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+        key = self._key(treedef, static, leaves)
+        path = None if key is None else store / f"{key}.exe"
+        with self._lock:
+            if path is None or key in self._memory or key in self._pending or path.exists():
+                return
+            done = self._pending[key] = threading.Event()
+        try:
+            entry = self._build(treedef, static, leaves)
+            self._store(path, entry, _count_slots(entry.out_static))
+            with self._lock:
+                self._memory.setdefault(key, entry)
+        finally:
+            with self._lock:
+                del self._pending[key]
+            done.set()
+
+
+def beside(fn: Callable[[], Any]):
+    """Runs ``fn()`` in a thread of its own with this thread's :func:`cancel_when` checks and 64-bit mode
+    (both thread-local); returns its ``concurrent.futures.Future`` (a :class:`Cancelled` inside ends it
+    quietly: the caller's own next call raises it where it matters)."""
+    check, before_build = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
+    x64 = bool(jax.config.jax_enable_x64)
+
+    def job():
+        with cancel_when(check or (lambda: False), before_build), jax.enable_x64(x64):
+            try:
+                return fn()
+            except Cancelled:
+                return None
+
+    pool = ThreadPoolExecutor(max_workers=1)
+    try:
+        return pool.submit(job)
+    finally:
+        pool.shutdown(wait=False)
 
 
 class _Slot:
@@ -438,5 +493,5 @@ def cached_jit(fn: Callable) -> CachedJit:
     return CachedJit(fn)
 
 
-__all__ = ["cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit",
+__all__ = ["beside", "cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit",
            "device_array", "is_building", "enable", "disable", "folder", "fingerprint", "spans"]

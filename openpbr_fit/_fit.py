@@ -226,7 +226,7 @@ class _Chunks:
         return np.concatenate([np.asarray(p) for p in parts[:-1]] + [np.asarray(last)], axis=0)
 
     def predict(self, partition: Partition, structure: Structure, values) -> np.ndarray:
-        outs = [_prediction(p, values) for p in self.problems(partition, structure)]  # dispatched, then read
+        outs = [_prediction(p, values) for p in self.problems(_NO_PARTITION, structure)]  # dispatched, then read
         return self.join([np.asarray(o, dtype=float) for o in outs])
 
     def curvature(self, partition: Partition, structure: Structure, u):
@@ -317,20 +317,6 @@ starts: a parent fitted without the film bends its specular colour and IOR to mi
 and brightness, which moves the grid's minimum off the true optical thickness."""
 
 
-@cached_jit
-def _grid_costs(problem: "_Problem", values, names: Tuple[str, ...], grid):
-    """½‖r‖² at each row of ``grid`` (G, len(names)), the named values replaced by the row."""
-
-    def one(row):
-        v = dict(values)
-        for i, n in enumerate(names):
-            v[n] = row[i]
-        r = (problem.predict(v) - problem.observed) * problem.weight
-        return 0.5 * jnp.sum(r * r)
-
-    return jax.lax.map(one, grid, batch_size=16)
-
-
 def _film_starts(problem: "_Problem", values: Mapping[str, Any], dtype,
                  neutral: Mapping[str, Any]) -> List[Dict[str, Any]]:
     """Starts for a thin film: its cost depends on the optical thickness n·d in narrow basins (one per
@@ -340,7 +326,12 @@ def _film_starts(problem: "_Problem", values: Mapping[str, Any], dtype,
     but for ``neutral`` (see :data:`FILM_NEUTRAL`)."""
     grid = np.array([(n, d) for n in FILM_GRID_IOR for d in FILM_GRID_THICKNESS])
     v = _as_dtype_values({**values, **neutral, "thin_film_weight": 1.0}, dtype)
-    costs = np.asarray(_grid_costs(problem, v, ("thin_film_ior", "thin_film_thickness"), device_array(grid, dtype)))
+    # the rows are evaluated by the structure's compiled prediction, the function that the results need
+    # if the film is chosen (a vmapped grid of its own took about as long to compile as that prediction)
+    rows = [_prediction(problem, {**v, "thin_film_ior": device_array(n, dtype), "thin_film_thickness":
+                                  device_array(d, dtype)}) for n, d in grid]  # all dispatched, then read
+    obs, weight = np.asarray(problem.observed, dtype=float), np.asarray(problem.weight, dtype=float)
+    costs = np.array([0.5 * np.sum(((np.asarray(r, dtype=float) - obs) * weight) ** 2) for r in rows])
     optical = grid[:, 0] * grid[:, 1]
     best: List[float] = []
     for i in np.argsort(np.where(np.isfinite(costs), costs, np.inf)):
@@ -397,7 +388,13 @@ def _curvature(problem: _Problem, u):
 
 @cached_jit
 def _prediction(problem: _Problem, values):
+    """The model's values of ``problem``'s samples (N, 3); call it on a problem with :data:`_NO_PARTITION`."""
     return problem.predict(values)
+
+
+_NO_PARTITION = Partition((), {})
+"""The partition of every problem given to :func:`_prediction`, which does not use it: one executable per
+structure and shape then serves the film's grid and the results, whatever their partitions."""
 
 
 @cached_jit
@@ -986,9 +983,31 @@ def fit(
                 values0[k] = start[k]
             fr, frozen_why = _free_for(values0, base, free, tuple(freeze))
             s = structure_of(values0)
+
+            def problem_at(v: Mapping[str, Any]):
+                """(partition, problem, u0) of a start at the values v, kept off the free parameters' bounds
+                (frozen values stay exactly as given)."""
+                v = {k: (x if k not in fr else tuple(_clip_start(k, x)) if PARAMETERS[k].type == "color3"
+                         else float(_clip_start(k, x))) for k, x in v.items()}
+                part = Partition(fr, {k: x for k, x in _as_dtype_values(v, jdt).items() if k not in fr})
+                u0 = _packed(part, {n: x for n, x in _as_dtype_values(v, jdt).items() if n in fr},
+                             np.dtype(jdt).name)
+                return v, part, _Problem(part, s, **data), u0
+
             if starts == "film grid":
-                starts = _film_starts(_Problem(Partition((), {}), s, **data), values0, jdt,
+                # the film's solve is built beside its grid (that build depends only on the structure, the free
+                # parameters and the shapes, not on the starts), unless a candidate queued before it is still
+                # running: two builds of its own would then slow that one, which decides the round first
+                solve_built = None
+                if round_over is None or round_over.leads():
+                    _, _, problem, u0 = problem_at(values0)
+                    solve_built = _aot.beside(lambda: _run.prepare(
+                        problem, u0, device_array(1, np.int32), device_array(1e-3, jdt), "lm", max_steps, tol_r,
+                        tol_a))
+                starts = _film_starts(_Problem(_NO_PARTITION, s, **data), values0, jdt,
                                       {k: start[k] for k in FILM_NEUTRAL})
+                if solve_built is not None:
+                    solve_built.result()
             # the overrides that apply to this candidate's free parameters, each once
             unique: Dict[Tuple, Dict] = {}
             for extra in starts or [{}]:
@@ -1026,13 +1045,7 @@ def fit(
                     v = _layer_values(base, layers, start, est, from_data=colours_from_data)
                     v.update({k: start[k] for k in freeze})
                 v.update({k: x for k, x in extra.items() if k in fr})
-                # keep the free parameters' starts off their bounds; frozen values stay exactly as given
-                v = {k: (x if k not in fr else tuple(_clip_start(k, x)) if PARAMETERS[k].type == "color3"
-                         else float(_clip_start(k, x))) for k, x in v.items()}
-                part = Partition(fr, {k: x for k, x in _as_dtype_values(v, jdt).items() if k not in fr})
-                problem = _Problem(part, s, **data)
-                u0 = _packed(part, {n: x for n, x in _as_dtype_values(v, jdt).items() if n in fr},
-                             np.dtype(jdt).name)
+                v, part, problem, u0 = problem_at(v)
                 if not shapes:
                     shapes.append((part, v, u0))
                 if u_start is not None and u_start[0] == fr:
@@ -1120,7 +1133,7 @@ def fit(
 
         def build_results_functions(part: Partition, s: Structure, v: Mapping[str, Any], u) -> None:
             with jax.enable_x64(dtype == "float64"):  # thread-local, as in run_candidate
-                _prediction(chunks.problems(part, s)[0], _as_dtype_values(v, jdt))
+                _prediction(chunks.problems(_NO_PARTITION, s)[0], _as_dtype_values(v, jdt))
                 _dx_du(part, u)
 
         def prebuild(key: Tuple, s: Structure, part: Partition, v: Mapping[str, Any], u) -> None:
@@ -1568,6 +1581,11 @@ class _Round:
         with self._lock:
             self._threads.pop(j, None)
 
+    def running_before(self, j: int) -> bool:
+        """Whether a candidate queued before ``j`` is running now."""
+        with self._lock:
+            return any(k < j for k in self._threads)
+
     def solving_before(self, j: int) -> bool:
         """Whether a candidate queued before ``j`` is running and not building a compiled function."""
         with self._lock:
@@ -1627,6 +1645,10 @@ class _Seat:
 
     def hold_build(self) -> None:
         self.round.hold_build(self.index)
+
+    def leads(self) -> bool:
+        """Whether no candidate queued before this one is running (its work is on the round's critical path)."""
+        return not self.round.running_before(self.index)
 
 
 def _gather_round(futures, rnd: _Round, poll: float = 0.05) -> list:

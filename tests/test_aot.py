@@ -246,6 +246,44 @@ def test_before_build_gate_runs_before_builds_only(store):
     assert gate == [False]
 
 
+def test_prepare_builds_without_running_and_a_call_meanwhile_waits_for_it(store):
+    import threading
+    import time
+
+    a = np.random.default_rng(2).normal(size=(3, 3)).astype(np.float32)
+    b = np.ones(3, dtype=np.float32)
+    f = _aot.CachedJit(_solve)
+    TRACES.clear()
+    started, release = threading.Event(), threading.Event()
+    real_build = f._build
+
+    def slow_build(*args):  # holds the build open until the caller's call is waiting on it
+        started.set()
+        release.wait(30)
+        return real_build(*args)
+
+    f._build = slow_build
+    with _aot.cancel_when(lambda: False):
+        built = _aot.beside(lambda: f.prepare(a, b, 4.0))
+    assert started.wait(30)
+    out = {}
+    caller = threading.Thread(target=lambda: out.setdefault("x", f(a, b, 4.0)["x"]))
+    caller.start()
+    time.sleep(0.2)
+    assert caller.is_alive() and TRACES == []  # the call waits for the prepared build: no second trace
+    release.set()
+    built.result(30)
+    caller.join(30)
+    assert TRACES == [4.0] and len(list(store.glob("*.exe"))) == 1
+    np.testing.assert_allclose(np.asarray(out["x"]), _expected(a, b, 4.0), rtol=1e-4)
+    f.prepare(a, b, 4.0)  # in memory already: nothing is built again
+    _aot.CachedJit(_solve).prepare(a, b, 4.0)  # on disk already: a call would load it
+    assert TRACES == [4.0]
+    with _aot.cancel_when(lambda: True):  # the thread takes the caller's checks: cancelled, quietly
+        assert _aot.beside(lambda: f.prepare(a, b, 5.0)).result(30) is None
+    assert TRACES == [4.0]
+
+
 def test_compiler_options_are_part_of_the_key(store, monkeypatch):
     a = np.eye(3, dtype=np.float32)
     b = np.ones(3, dtype=np.float32)
