@@ -1133,8 +1133,10 @@ def fit(
 
         def build_results_functions(part: Partition, s: Structure, v: Mapping[str, Any], u) -> None:
             with jax.enable_x64(dtype == "float64"):  # thread-local, as in run_candidate
+                # the small ones of the partition (dx/du, and the values at u) beside the prediction's build
+                side = _aot.beside(lambda: (_dx_du(part, u), _unpacked(part, u)))
                 _prediction(chunks.problems(_NO_PARTITION, s)[0], _as_dtype_values(v, jdt))
-                _dx_du(part, u)
+                side.result()
 
         def prebuild(key: Tuple, s: Structure, part: Partition, v: Mapping[str, Any], u) -> None:
             def job():
