@@ -130,14 +130,11 @@ class Case:
 _MS = ", ".join(f"{r:g}" for r in _fit.ROUGHNESS_STARTS)
 
 
-def _film_starts() -> str:
-    """The thickness starts of the structure search (the name changed between versions of _fit)."""
-    starts = getattr(_fit, "LAYER_STARTS", {}).get("thin_film")
-    if starts:
-        ts = [s["thin_film_thickness"] for s in starts if "thin_film_thickness" in s]
-    else:
-        ts = list(getattr(_fit, "FILM_STARTS", ()))
-    return ", ".join(f"{t:g}" for t in dict.fromkeys(ts)) if ts else "several values"
+def _film_grid() -> str:
+    """The film's grid of starts (the fit's constants)."""
+    ts = _fit.FILM_GRID_THICKNESS
+    return (f"a grid of thin_film_ior ({', '.join(f'{n:g}' for n in _fit.FILM_GRID_IOR)}) x thin_film_thickness "
+            f"({len(ts)} values, {min(ts):g}-{max(ts):g} um)")
 
 
 def _layer_starts(layer: str) -> str:
@@ -224,10 +221,9 @@ CASES: List[Case] = [
     Case("film_3um", "thin film weight 1, thickness 3 um",
          {"base_color": (0.4, 0.3, 0.2), "specular_roughness": 0.3, "thin_film_weight": 1.0,
           "thin_film_thickness": 3.0, "thin_film_ior": 2.0}, "dielectric+thin_film",
-         remedy=(f"the structure search multi-starts the thickness at "
-                 f"{_film_starts()} um, but a fixed structure starts it at its "
-                 f"default only (the roughness multi-start {_MS} does not move it), so a thick film's "
-                 f"oscillating cost has many local minima")),
+         remedy=(f"a fixed structure, like the search, fits the structure without the film first, then starts "
+                 f"the film at the best optical thicknesses of {_film_grid()}; a 3 um film lies beyond the grid, "
+                 f"and its oscillating cost has many narrow local minima")),
     Case("coat_tir", "coat_ior 2.0 over specular_ior 1.3 (the spec's TIR fix)",
          {"base_color": (0.2, 0.4, 0.6), "specular_roughness": 0.3, "specular_ior": 1.3, "coat_weight": 1.0,
           "coat_roughness": 0.1, "coat_ior": 2.0}, "dielectric+coat",

@@ -1298,7 +1298,15 @@ def fit(
                 for layer in layers if multistart else ():  # the layers' own known minima (not the film's grid)
                     if isinstance(LAYER_STARTS.get(layer), list):
                         starts = [dict(a, **c) for a in starts for c in LAYER_STARTS[layer]]
-                best = run_candidate(base, layers, start, starts, from_data=True)
+                if multistart and "thin_film" in layers:
+                    # as in the search: the structure without the film first, then the film from the grid of
+                    # its optical thickness at that fit's values (from the default start alone, a film lands
+                    # in one of its cost's many narrow basins)
+                    under = tuple(l for l in layers if l != "thin_film")
+                    run_candidate(base, under, start, starts, from_data=True)
+                    best = run_candidate(base, layers, values_of((base, under)), _layer_starts("thin_film"))
+                else:
+                    best = run_candidate(base, layers, start, starts, from_data=True)
 
             with record_lock:
                 search_over.set()

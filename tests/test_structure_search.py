@@ -342,20 +342,39 @@ def test_a_build_waits_beside_an_earlier_solve_only_in_a_round_that_built_nothin
         cold.seat(1).hold_build()
 
 
-def test_a_film_on_a_dielectric_is_found_at_its_optical_thickness(tmp_path):
-    """A film on the gray card (0.3 µm, IOR 2.2; experiments/layer_order.py).  Fitted without the film, the
-    dielectric base bends its specular colour to green and its IOR to about 2.6 to mimic it; the film's grid
-    from those values ranked the true optical thickness 30th of 49 (on layer_order.py's capture), and the
-    search took a coat and fuzz besides a film elsewhere.  From the start's own specular colour and IOR (``_fit.FILM_NEUTRAL``) the grid finds
-    it."""
+@pytest.fixture(scope="module")
+def gray_film(tmp_path_factory):
+    """A film on the gray card (0.3 µm, IOR 2.2; experiments/layer_order.py)."""
     gray = opf.Material.load(Path(__file__).parent / "data" / "openpbr_spec" / "examples" / "open_pbr_gray_card.mtlx")
     truth = {"specular_roughness": 0.3, "thin_film_weight": 1.0, "thin_film_thickness": 0.3, "thin_film_ior": 2.2}
-    folder = opf.write_capture(tmp_path / "film", opf.Material({**gray.parameters, **truth}), DATA / "thin_film")
-    r = opf.fit(folder)
-    assert r.candidate.label == "dielectric+thin_film", [c.label for c in r.candidates]
+    return opf.write_capture(tmp_path_factory.mktemp("gray_film") / "film", opf.Material({**gray.parameters, **truth}),
+                             DATA / "thin_film")
+
+
+def _film_recovered(r) -> None:
     assert r.parameters["thin_film_thickness"] == pytest.approx(0.3, rel=0.02)
     assert r.parameters["thin_film_ior"] == pytest.approx(2.2, rel=0.02)
     assert r.metrics["relative_rmse"] <= 2e-4
+
+
+def test_a_film_on_a_dielectric_is_found_at_its_optical_thickness(gray_film):
+    """Fitted without the film, the dielectric base bends its specular colour to green and its IOR to about
+    2.6 to mimic it; the film's grid from those values ranked the true optical thickness 30th of 49 (on
+    layer_order.py's capture), and the search took a coat and fuzz besides a film elsewhere.  From the
+    start's own specular colour and IOR (``_fit.FILM_NEUTRAL``) the grid finds it."""
+    r = opf.fit(gray_film)
+    assert r.candidate.label == "dielectric+thin_film", [c.label for c in r.candidates]
+    _film_recovered(r)
+
+
+def test_a_fixed_structure_with_a_film_takes_the_film_grid_too(gray_film):
+    """From the default start with the roughness multi-start alone, the fixed structure dielectric+thin_film
+    ended at 0.75 µm and IOR 4.2 (relative RMSE 2 %): like the search, it now fits the structure without the
+    film first and starts the film from the grid of its optical thickness."""
+    r = opf.fit(gray_film, structure="dielectric+thin_film")
+    assert [c.label for c in r.candidates] == ["dielectric", "dielectric+thin_film"]
+    assert r.candidate.label == "dielectric+thin_film"
+    _film_recovered(r)
 
 
 def test_a_narrow_metal_highlight_gets_honest_standard_errors(noisy_copper):
