@@ -327,7 +327,8 @@ def _film_starts(problem: "_Problem", values: Mapping[str, Any], dtype,
     grid = np.array([(n, d) for n in FILM_GRID_IOR for d in FILM_GRID_THICKNESS])
     v = _as_dtype_values({**values, **neutral, "thin_film_weight": 1.0}, dtype)
     # the rows are evaluated by the structure's compiled prediction, the function that the results need
-    # if the film is chosen (a vmapped grid of its own took about as long to compile as that prediction)
+    # if the film is chosen (a vmapped grid of its own took 2.3 s to build on the thin_film capture, beside
+    # the coat's build; the prediction about 1 s)
     rows = [_prediction(problem, {**v, "thin_film_ior": device_array(n, dtype), "thin_film_thickness":
                                   device_array(d, dtype)}) for n, d in grid]  # all dispatched, then read
     obs, weight = np.asarray(problem.observed, dtype=float), np.asarray(problem.weight, dtype=float)
