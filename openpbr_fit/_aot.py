@@ -403,7 +403,6 @@ class CachedJit:
         return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
                                       is_leaf=lambda x: isinstance(x, _Slot))
 
-
     def prepare(self, *args, **kwargs) -> None:
         """Builds and stores the executable that a call with these arguments would run, without running it,
         unless it is in memory or on disk already (a call loads it in milliseconds) or no store is enabled.

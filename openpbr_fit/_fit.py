@@ -323,7 +323,8 @@ def _film_starts(problem: "_Problem", values: Mapping[str, Any], dtype,
     interference order) and on the IOR in wider ones, so the optical thickness comes from a grid of
     the cost (forward evaluations only, the film at full weight), and the LM starts at the best
     optical thicknesses with several IORs each.  The grid and the starts take the parent's values
-    but for ``neutral`` (see :data:`FILM_NEUTRAL`)."""
+    but for ``neutral`` (see :data:`FILM_NEUTRAL`).  ``problem``: the search's samples with
+    :data:`_NO_PARTITION` (the grid runs on :func:`_prediction`)."""
     grid = np.array([(n, d) for n in FILM_GRID_IOR for d in FILM_GRID_THICKNESS])
     v = _as_dtype_values({**values, **neutral, "thin_film_weight": 1.0}, dtype)
     # the rows are evaluated by the structure's compiled prediction, the function that the results need
