@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -38,7 +39,7 @@ from openpbr_fit._fit import _metrics  # noqa: E402  (the fit's own per-image an
 DEFAULT = ROOT.parent / "shared" / "reference" / "captures"
 SHOWN = ("base_metalness", "base_color", "base_diffuse_roughness", "specular_color", "specular_roughness",
          "specular_roughness_anisotropy", "specular_ior", "coat_weight", "coat_roughness", "coat_ior",
-         "fuzz_weight", "fuzz_color", "fuzz_roughness")
+         "fuzz_weight", "fuzz_color", "fuzz_roughness", "thin_film_weight", "thin_film_thickness", "thin_film_ior")
 
 
 def _fmt(v):
@@ -75,7 +76,8 @@ def render_table(folders):
 
 
 def fit_table(folders):
-    rows = ["| capture | structure | image rel. RMSE | per-pixel rel. RMSE | wall (compile) | "
+    rows = ["Fitted one after the other in one process, with a compilation cache that starts empty.", "",
+            "| capture | structure | image rel. RMSE | per-pixel rel. RMSE | wall (compile) | "
             "parameter: fitted / truth |", "|---|---|---|---|---|---|"]
     for folder in folders:
         truth = opf.Material.load(folder / "ground_truth.json").parameters
@@ -103,7 +105,10 @@ def main(argv=None):
     folders = sorted(p for p in Path(args.captures).iterdir() if (p / "capture.json").exists())
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    opf.enable_compilation_cache()
+    # a cache that starts empty, so that the wall times are those of a first run (later captures reuse in
+    # memory and on disk what earlier ones compiled, as a user's run of several would)
+    cache = tempfile.TemporaryDirectory(prefix="openpbr_fit_reference_")
+    opf.enable_compilation_cache(cache.name)
     text = "### Our renders of the reference captures\n\n" + render_table(folders)
     replace_section("reference-render", text)
     if not args.no_fit:
