@@ -375,27 +375,24 @@ class CachedJit:
         key = self._key(treedef, static, leaves)
         if key is None:
             return self._jitted(*args, **kwargs)
-        with self._lock:
-            entry = self._memory.get(key)
-            pending = self._pending.get(key) if entry is None else None
-        if pending is not None:  # being built by :meth:`prepare` in another thread: not built twice
-            pending.wait()
-            with self._lock:
-                entry = self._memory.get(key)
-        if entry is None:
-            path = store / f"{key}.exe"
-            entry = self._load(path, len(leaves)) if path.exists() else None
-            outs = None
-            if entry is not None:
-                try:  # the first run of a loaded executable is checked: a bad one is rebuilt
-                    outs = jax.block_until_ready(entry.compiled(*leaves))
-                except Exception:
-                    entry = None
-            if entry is None:
-                entry = self._build(treedef, static, leaves)
-                self._store(path, entry, _count_slots(entry.out_static))
-            with self._lock:
-                entry = self._memory.setdefault(key, entry)
+        entry, mine = self._claim(key)
+        if entry is None:  # this thread loads or builds it; another one that asks meanwhile waits for it
+            try:
+                path = store / f"{key}.exe"
+                entry = self._load(path, len(leaves)) if path.exists() else None
+                outs = None
+                if entry is not None:
+                    try:  # the first run of a loaded executable is checked: a bad one is rebuilt
+                        outs = jax.block_until_ready(entry.compiled(*leaves))
+                    except Exception:
+                        entry = None
+                if entry is None:
+                    entry = self._build(treedef, static, leaves)
+                    self._store(path, entry, _count_slots(entry.out_static))
+                with self._lock:
+                    entry = self._memory.setdefault(key, entry)
+            finally:
+                self._release(key, mine)
             if outs is None:
                 outs = entry.compiled(*leaves)
         else:
@@ -403,11 +400,30 @@ class CachedJit:
         return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
                                       is_leaf=lambda x: isinstance(x, _Slot))
 
+    def _claim(self, key: str):
+        """(the entry, None) when it is in memory; else (None, an event) once this thread is the one to load
+        or build it, after waiting for a load or build of it in another thread (see :meth:`_release`)."""
+        while True:
+            with self._lock:
+                entry = self._memory.get(key)
+                if entry is not None:
+                    return entry, None
+                pending = self._pending.get(key)
+                if pending is None:
+                    mine = self._pending[key] = threading.Event()
+                    return None, mine
+            pending.wait()  # then in memory, or (that thread was stopped) this one's to do
+
+    def _release(self, key: str, mine: threading.Event) -> None:
+        with self._lock:
+            self._pending.pop(key, None)
+        mine.set()
+
     def prepare(self, *args, **kwargs) -> None:
         """Builds and stores the executable that a call with these arguments would run, without running it,
         unless it is in memory or on disk already (a call loads it in milliseconds) or no store is enabled.
         A call with the same key from another thread meanwhile waits for this build instead of building
-        it too.  Raises :class:`Cancelled` as a call would."""
+        it too (as it waits for another call's load or build), and a build in progress is not begun again.  Raises :class:`Cancelled` as a call would."""
         store = _FOLDER
         if store is None:
             return
@@ -418,16 +434,14 @@ class CachedJit:
         with self._lock:
             if path is None or key in self._memory or key in self._pending or path.exists():
                 return
-            done = self._pending[key] = threading.Event()
+            mine = self._pending[key] = threading.Event()
         try:
             entry = self._build(treedef, static, leaves)
             self._store(path, entry, _count_slots(entry.out_static))
             with self._lock:
                 self._memory.setdefault(key, entry)
         finally:
-            with self._lock:
-                del self._pending[key]
-            done.set()
+            self._release(key, mine)
 
 
 def beside(fn: Callable[[], Any]):

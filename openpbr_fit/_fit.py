@@ -72,7 +72,7 @@ from ._disable import disabled
 from ._material import Material
 from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from ._reparam import Partition, as_python, near_bound
-from ._solvers import SOLVERS, _normal_equations, solve, solve_summed
+from ._solvers import SOLVERS, _normal_equations, prepare_summed, solve, solve_summed
 from . import _aot
 from ._aot import cached_jit, device_array
 
@@ -1135,8 +1135,15 @@ def fit(
 
         def build_results_functions(part: Partition, s: Structure, v: Mapping[str, Any], u) -> None:
             with jax.enable_x64(dtype == "float64"):  # thread-local, as in run_candidate
-                # the small ones of the partition (dx/du, and the values at u) beside the prediction's build
-                side = _aot.beside(lambda: (_dx_du(part, u), _unpacked(part, u)))
+                # the small ones of the partition beside the prediction's build: dx/du, the values at u, and the
+                # refine's two compiled LM steps (on the host's normal equations over every sample)
+                def small():
+                    if coarse and solver == "lm":  # first: the refine follows the search at once
+                        prepare_summed(u, rtol=tol_r, box=part.box(jdt), diag_floor=REFINE_DIAG_FLOOR)
+                    _dx_du(part, u)
+                    _unpacked(part, u)
+
+                side = _aot.beside(small)
                 _prediction(chunks.problems(_NO_PARTITION, s)[0], _as_dtype_values(v, jdt))
                 side.result()
 
@@ -1329,7 +1336,7 @@ def fit(
 
         def results_functions():
             if early is not None:
-                early.result()  # (one build at a time: a second one of the same function would not wait)
+                early.result()  # (the prebuild first: what it built is then in memory)
             build_results_functions(f_chosen["part"], f_chosen["structure"], values_of(key), f_chosen["u"])
 
         builder = ThreadPoolExecutor(max_workers=1)  # not queued behind a prebuild of another structure

@@ -266,6 +266,19 @@ def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu
                         rtol=rtol, gtol=gtol, lambda_max=lambda_max)
 
 
+def prepare_summed(y0, *, rtol: Optional[float] = None, box=None, diag_floor: float = DIAG_FLOOR,
+                   solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt()) -> None:
+    """Builds (see ``CachedJit.prepare``) the two compiled steps that :func:`solve_summed` with these
+    arguments and y0's shape and dtype will call, without running them: e.g. in a thread while the solve's
+    normal equations are still being fitted elsewhere."""
+    dtype, p = y0.dtype, y0.shape[0]
+    scalar, vector = device_array(0.0, dtype), device_array(np.zeros((p,)), dtype)
+    square, flag = device_array(np.zeros((p, p)), dtype), device_array(True)
+    _proposal.prepare(y0, square, vector, scalar, box, solver.max_step, diag_floor)
+    _judgement.prepare(flag, flag, vector, scalar, square, vector, scalar, vector, scalar, scalar, scalar,
+                       solver.rtol if rtol is None else rtol, solver.gtol, solver.lambda_max)
+
+
 def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: Optional[float] = None, lambda_init: float = 1e-3,
                  box=None, progress: Optional[Callable[[int, float], None]] = None,
                  diag_floor: float = DIAG_FLOOR, solver: NormalLevenbergMarquardt = NormalLevenbergMarquardt(),

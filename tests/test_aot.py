@@ -284,6 +284,37 @@ def test_prepare_builds_without_running_and_a_call_meanwhile_waits_for_it(store)
     assert TRACES == [4.0]
 
 
+def test_two_calls_of_one_key_build_it_once(store):
+    import threading
+
+    a = np.eye(2, dtype=np.float32)
+    b = np.ones(2, dtype=np.float32)
+    f = _aot.CachedJit(_solve)
+    TRACES.clear()
+    started, release = threading.Event(), threading.Event()
+    real_build = f._build
+
+    def slow_build(*args):
+        started.set()
+        release.wait(30)
+        return real_build(*args)
+
+    f._build = slow_build
+    outs = []
+    first = threading.Thread(target=lambda: outs.append(f(a, b, 6.0)["x"]))
+    first.start()
+    assert started.wait(30)
+    second = threading.Thread(target=lambda: outs.append(f(a, b, 6.0)["x"]))
+    second.start()
+    second.join(0.2)
+    assert second.is_alive()  # waiting for the first one's build, not building it too
+    release.set()
+    first.join(30)
+    second.join(30)
+    assert TRACES == [6.0] and len(outs) == 2
+    np.testing.assert_allclose(np.asarray(outs[1]), _expected(a, b, 6.0), rtol=1e-4)
+
+
 def test_compiler_options_are_part_of_the_key(store, monkeypatch):
     a = np.eye(3, dtype=np.float32)
     b = np.ones(3, dtype=np.float32)
