@@ -447,6 +447,10 @@ holds at most LAYER_MIN_GAIN of its squares, ends its round and the search, as t
 for a layer to fit is less than the least gain for which a layer is kept.  Judged, like the noise test,
 over up to NOISE_TEST_SAMPLES samples, for a candidate whose subset does not contradict it.  Float data
 have no such bound."""
+ROUNDING_SCREEN = 0.01
+"""The search's subset screens a candidate for the rounding test over more samples at ROUNDING_SHARE less this:
+the binomial standard error of a 0.99 share over the subset's 18 000 values is 0.07 %, so a candidate whose
+share over every sample could reach ROUNDING_SHARE passes the screen."""
 
 
 def _rounding(residual: np.ndarray, bound: np.ndarray) -> Tuple[float, float]:
@@ -1095,7 +1099,7 @@ def fit(
             # contradict and that would be kept over its parent (a layer round's candidates; see WHITE_Z)
             kept = parent is None or (cost < parent.cost * (1.0 - LAYER_MIN_GAIN) and bic < parent.bic - BIC_MARGIN)
             if searched and kept and (solver == "lm" or screen) and not cancelled() and (
-                    (white is not None and white.plausible) or (within is not None and within >= ROUNDING_SHARE - 0.01)):
+                    (white is not None and white.plausible) or (within is not None and within >= ROUNDING_SHARE - ROUNDING_SCREEN)):
                 # (a subset of every sample is already the tests' samples: its residual decides)
                 white_t, within_t, excess_t, normal_all = noise_test(part, s, u) if coarse else (white, within, excess,
                                                                                                  None)
