@@ -1266,21 +1266,25 @@ def fit(
                 # look like a dielectric, but a base BASE_RATIO times worse than the other is not that)
                 parents = [c for c in parents if c.cost <= BASE_RATIO * parents[0].cost or c is parents[0]]
 
-                def settled(c: Candidate) -> bool:
-                    """Below the floor, or fitted to the noise or the rounding: no layer has enough left to fit."""
+                def settled(c: Candidate) -> Optional[str]:
+                    """Why no layer has enough left to fit (below the floor, or fitted to the noise or the
+                    rounding), or None."""
                     if 2.0 * c.cost / arrays_search["observed"].size <= variance_floor:
-                        return True
-                    if c.ends_search:
-                        w = c.whiteness
-                        say(f"{c.label:40s} " + (
-                            f"residual is spatially white (neighbour correlation {w.correlation:.4f} ± "
+                        return ""
+                    if not c.ends_search:
+                        return None
+                    w = c.whiteness
+                    return (f"residual is spatially white (neighbour correlation {w.correlation:.4f} ± "
                             f"{w.error:.4f}, {w.pairs} pairs)" if w is not None and w.white else
                             f"reproduces {100 * c.within_rounding:.1f} % of the values to within their code "
-                            "values' rounding") + ": the search stops")
-                        return True
-                    return False
+                            "values' rounding")
 
-                while not settled(best):
+                while True:
+                    why = settled(best)
+                    if why is not None:
+                        if why:
+                            say(f"{best.label:40s} {why}: the search stops")
+                        break
                     jobs = []
                     for parent in parents:
                         warm = values_of((parent.base, tuple(sorted(parent.layers))))
