@@ -195,7 +195,7 @@ def child(cfg: Dict[str, Any]) -> Dict[str, Any]:
             return _fit._summed_normal_equations(problems, y, "lm", 100, 1e-5, 1e-6)
 
         def forward(_, y):
-            return chunks.predict(part, structure_of(v), part.unpack(y))
+            return chunks.predict(structure_of(v), part.unpack(y))
 
         out["chunks"] = len(problems)
 

@@ -370,9 +370,7 @@ class CachedJit:
         store = _FOLDER
         if store is None:
             return self._jitted(*args, **kwargs)
-        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
-        leaves, treedef = jax.tree_util.tree_flatten(dynamic)
-        key = self._key(treedef, static, leaves)
+        treedef, static, leaves, key = self._signature(args, kwargs)
         if key is None:
             return self._jitted(*args, **kwargs)
         entry, mine = self._claim(key)
@@ -387,10 +385,8 @@ class CachedJit:
                     except Exception:
                         entry = None
                 if entry is None:
-                    entry = self._build(treedef, static, leaves)
-                    self._store(path, entry, _count_slots(entry.out_static))
-                with self._lock:
-                    entry = self._memory.setdefault(key, entry)
+                    entry = self._built(path, treedef, static, leaves)
+                entry = self._keep(key, entry)
             finally:
                 self._release(key, mine)
             if outs is None:
@@ -399,6 +395,23 @@ class CachedJit:
             outs = entry.compiled(*leaves)
         return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
                                       is_leaf=lambda x: isinstance(x, _Slot))
+
+    def _signature(self, args, kwargs):
+        """(treedef, static part, array leaves, key or None) of a call's arguments."""
+        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
+        leaves, treedef = jax.tree_util.tree_flatten(dynamic)
+        return treedef, static, leaves, self._key(treedef, static, leaves)
+
+    def _built(self, path: Path, treedef, static, leaves) -> _Entry:
+        """A new build, stored at ``path``."""
+        entry = self._build(treedef, static, leaves)
+        self._store(path, entry, _count_slots(entry.out_static))
+        return entry
+
+    def _keep(self, key: str, entry: _Entry) -> _Entry:
+        """The entry kept in memory for ``key`` (the first one kept, should two threads have made one)."""
+        with self._lock:
+            return self._memory.setdefault(key, entry)
 
     def _claim(self, key: str):
         """(the entry, None) when it is in memory; else (None, an event) once this thread is the one to load
@@ -421,31 +434,26 @@ class CachedJit:
 
     def prepare(self, *args, **kwargs) -> None:
         """Builds and stores the executable that a call with these arguments would run, without running it,
-        unless it is in memory or on disk already (a call loads it in milliseconds) or no store is enabled.
-        A call with the same key from another thread meanwhile waits for this build instead of building
-        it too (as it waits for another call's load or build), and a build in progress is not begun again.  Raises :class:`Cancelled` as a call would."""
+        unless it is in memory or on disk already (a call loads it in milliseconds), being loaded or built
+        now, or no store is enabled.  A call with the same key from another thread meanwhile waits for this
+        build instead of building it too.  Raises :class:`Cancelled` as a call would."""
         store = _FOLDER
         if store is None:
             return
-        dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
-        leaves, treedef = jax.tree_util.tree_flatten(dynamic)
-        key = self._key(treedef, static, leaves)
+        treedef, static, leaves, key = self._signature(args, kwargs)
         path = None if key is None else store / f"{key}.exe"
         with self._lock:
             if path is None or key in self._memory or key in self._pending or path.exists():
                 return
             mine = self._pending[key] = threading.Event()
         try:
-            entry = self._build(treedef, static, leaves)
-            self._store(path, entry, _count_slots(entry.out_static))
-            with self._lock:
-                self._memory.setdefault(key, entry)
+            self._keep(key, self._built(path, treedef, static, leaves))
         finally:
             self._release(key, mine)
 
 
-def beside(fn: Callable[[], Any]):
-    """Runs ``fn()`` in a thread of its own with this thread's :func:`cancel_when` checks and 64-bit mode
+def beside(fn: Callable[..., Any], *args, **kwargs):
+    """Runs ``fn(*args, **kwargs)`` in a thread of its own with this thread's :func:`cancel_when` checks and 64-bit mode
     (both thread-local); returns its ``concurrent.futures.Future`` (a :class:`Cancelled` inside ends it
     quietly: the caller's own next call raises it where it matters)."""
     check, before_build = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
@@ -454,7 +462,7 @@ def beside(fn: Callable[[], Any]):
     def job():
         with cancel_when(check or (lambda: False), before_build), jax.enable_x64(x64):
             try:
-                return fn()
+                return fn(*args, **kwargs)
             except Cancelled:
                 return None
 

@@ -225,7 +225,8 @@ class _Chunks:
         last = parts[-1][(len(self.starts) - 1) * self.size - self.starts[-1]:]
         return np.concatenate([np.asarray(p) for p in parts[:-1]] + [np.asarray(last)], axis=0)
 
-    def predict(self, partition: Partition, structure: Structure, values) -> np.ndarray:
+    def predict(self, structure: Structure, values) -> np.ndarray:
+        """The model's values of every sample (n, 3) at ``values`` (every parameter's)."""
         outs = [_prediction(p, values) for p in self.problems(_NO_PARTITION, structure)]  # dispatched, then read
         return self.join([np.asarray(o, dtype=float) for o in outs])
 
@@ -380,6 +381,12 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
             why = "" if math.isfinite(cost) else "non-finite cost"
             return u, cost, finished and not why, done, jtj, damping, why, r
         say(f"  {label}: step {done}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
+
+
+def _prepare_solve(problem: _Problem, u0, solver: str, max_steps: int, rtol: float, atol: float, dtype) -> None:
+    """Builds the ``_run`` that :func:`_solve_in_pieces` with these arguments calls (its budget and damping
+    are traced: any values), without running it (``CachedJit.prepare``)."""
+    _run.prepare(problem, u0, device_array(1, np.int32), device_array(1e-3, dtype), solver, max_steps, rtol, atol)
 
 
 @cached_jit
@@ -1006,10 +1013,9 @@ def fit(
                 # running: two builds of its own would then slow that one, which decides the round first
                 solve_built = None
                 if round_over is None or round_over.leads():
-                    _, _, problem, u0 = problem_at(values0)
-                    solve_built = _aot.beside(lambda: _run.prepare(
-                        problem, u0, device_array(1, np.int32), device_array(1e-3, jdt), "lm", max_steps, tol_r,
-                        tol_a))
+                    _, _, film_problem, film_u0 = problem_at(values0)
+                    solve_built = _aot.beside(_prepare_solve, film_problem, film_u0, "lm", max_steps, tol_r, tol_a,
+                                              jdt)
                 starts = _film_starts(_Problem(_NO_PARTITION, s, **data), values0, jdt,
                                       {k: start[k] for k in FILM_NEUTRAL})
                 if solve_built is not None:
@@ -1360,7 +1366,7 @@ def fit(
                 cost_all = at_u[0]
             else:
                 ready.result()  # the prediction is being built beside: not a second build of it here
-                r_full = (chunks.predict(fitted[key]["part"], fitted[key]["structure"],
+                r_full = (chunks.predict(fitted[key]["structure"],
                                          _as_dtype_values(values_of(key), jdt)) - obs) * weights_all
                 cost_all = 0.5 * float(np.sum(r_full ** 2))
             refined = not 2.0 * cost_all / m <= REFINE_BELOW ** 2
@@ -1397,7 +1403,7 @@ def fit(
         weight = weights_all
 
         def residuals_of(vals):
-            return (chunks.predict(part, f["structure"], _as_dtype_values(vals, jdt)) - obs) * weight
+            return (chunks.predict(f["structure"], _as_dtype_values(vals, jdt)) - obs) * weight
 
         def cost_of(vals):
             return 0.5 * float(np.sum(residuals_of(vals) ** 2))
@@ -1562,7 +1568,7 @@ def fit(
                 warnings_out.append(f"{name} is undetermined by these data")
 
         material = Material(values, name="fitted")
-        pred = chunks.predict(part, f["structure"], _as_dtype_values(values, jdt))
+        pred = chunks.predict(f["structure"], _as_dtype_values(values, jdt))
 
     metrics, per_image = _metrics(samples, obs, pred)
     r_final = (pred - obs) * weights_all

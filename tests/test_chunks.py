@@ -47,7 +47,7 @@ def test_chunks_cover_every_sample_once(problem_parts):
         # every sample's weight counts exactly once over the chunks
         assert float(sum(np.sum(np.asarray(d["weight"]) > 0) for d in chunks.data)) == 3 * 1000
         values = part.unpack(u)
-        np.testing.assert_allclose(chunks.predict(part, whole.structure, values),
+        np.testing.assert_allclose(chunks.predict(whole.structure, values),
                                    np.asarray(whole.predict(values)), rtol=1e-12, atol=1e-15)
         # summed normal equations = the one-pass ones
         r, cost, jtj, jtr, _ = _solvers._normal_equations(lambda y, a: (whole(y), None), u, None)
@@ -124,3 +124,34 @@ def test_fit_refined_over_chunks_reaches_the_truth(problem_parts, monkeypatch):
     assert res.samples_used == 1000 and res.metrics["relative_rmse"] < 1e-4
     for name in FREE:
         np.testing.assert_allclose(np.asarray(res.parameters[name]), np.asarray(truth[name]), atol=2e-3, rtol=2e-3)
+
+
+def test_prepared_solves_are_the_ones_the_solves_run(problem_parts, tmp_path, monkeypatch):
+    """``_prepare_solve`` and ``prepare_summed`` build, without running, what ``_solve_in_pieces`` and
+    ``solve_summed`` then call: the solves build nothing more (with fresh wrappers and an empty store, so
+    that nothing comes from this process's memory or an earlier run)."""
+    from openpbr_fit import _aot
+
+    _, truth, arrays = problem_parts
+    for mod, name in ((_fit, "_run"), (_solvers, "_proposal"), (_solvers, "_judgement")):
+        monkeypatch.setattr(mod, name, _aot.CachedJit(getattr(mod, name)._fn))
+    folder = _aot.folder()
+    _aot.enable(tmp_path / "exe")
+    try:
+        whole, chunks, part, u0 = _setup(truth, arrays, np.float32, 1000)  # chunks of the solve's shape, as in a fit
+        box = part.box(jnp.float32)
+        t0 = _aot.time.perf_counter()
+        _fit._prepare_solve(whole, u0, "lm", 100, 1e-5, 1e-6, np.float32)
+        _solvers.prepare_summed(u0, rtol=1e-5, box=box, diag_floor=_fit.REFINE_DIAG_FLOOR)
+        assert [k for _, _, k in _aot.spans(t0)] == ["build"] * 3
+        t1 = _aot.time.perf_counter()
+        _fit._solve_in_pieces(whole, u0, 20, "lm", 100, 1e-5, 1e-6, np.float32, None, lambda _: None)
+        problems = chunks.problems(part, whole.structure)
+        _solvers.solve_summed(lambda u: _fit._summed_normal_equations(problems, u, "lm", 100, 1e-5, 1e-6), u0,
+                              3 * 1000, steps=3, rtol=1e-5, box=box, diag_floor=_fit.REFINE_DIAG_FLOOR)
+        assert [k for _, _, k in _aot.spans(t1) if k == "build"] == []
+    finally:
+        if folder is None:
+            _aot.disable()
+        else:
+            _aot.enable(folder)
