@@ -91,6 +91,63 @@ def cancel_when(check: Callable[[], bool], before_build: Optional[Callable[[], N
         _CANCEL.check, _CANCEL.before_build = previous
 
 
+class _Turns:
+    """The Python side of builds (the trace and the lowering, which hold the GIL) one thread at a time, the
+    most urgent first (see :func:`urgency`); a thread in its turn may build again inside it (reentrant).
+
+    Two threads tracing at once only take turns on the GIL, so both traces end late; one after the other,
+    the first one's XLA compile (which releases the GIL) overlaps the second one's trace."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._owner: Optional[int] = None
+        self._depth = 0
+        self._waiting: list = []  # (urgency, arrival) of the threads waiting for a turn
+        self._arrivals = 0
+
+    @contextlib.contextmanager
+    def turn(self, poll: float = 0.02):
+        me = threading.get_ident()
+        with self._cond:
+            if self._owner == me:
+                self._depth += 1
+            else:
+                self._arrivals += 1
+                ticket = (getattr(_CANCEL, "urgency", 0), self._arrivals)
+                self._waiting.append(ticket)
+                try:
+                    while self._owner is not None or min(self._waiting) != ticket:
+                        self._cond.wait(poll)
+                        _check_cancelled()
+                finally:
+                    self._waiting.remove(ticket)
+                    self._cond.notify_all()
+                self._owner, self._depth = me, 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._depth -= 1
+                if not self._depth:
+                    self._owner = None
+                    self._cond.notify_all()
+
+
+_TURNS = _Turns()
+
+
+@contextlib.contextmanager
+def urgency(level: int):
+    """Within this block, this thread's builds take their turn to trace (see :class:`_Turns`) after those of
+    threads of a lower ``level`` that are waiting too (0 where none is set; equal levels in order of arrival)."""
+    previous = getattr(_CANCEL, "urgency", 0)
+    _CANCEL.urgency = level
+    try:
+        yield
+    finally:
+        _CANCEL.urgency = previous
+
+
 def _check_cancelled() -> None:
     check = getattr(_CANCEL, "check", None)
     if check is not None and check():
@@ -308,10 +365,11 @@ class CachedJit:
         t0 = time.perf_counter()
         _BUILDING.add(me)
         try:
-            _check_cancelled()
-            traced = jax.jit(flat).trace(*leaves)
-            _check_cancelled()
-            lowered = traced.lower()
+            with _TURNS.turn():
+                _check_cancelled()
+                traced = jax.jit(flat).trace(*leaves)
+                _check_cancelled()
+                lowered = traced.lower()
             _check_cancelled()
             with _not_into_persistent_cache():
                 compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
@@ -453,14 +511,15 @@ class CachedJit:
 
 
 def beside(fn: Callable[..., Any], *args, **kwargs):
-    """Runs ``fn(*args, **kwargs)`` in a thread of its own with this thread's :func:`cancel_when` checks and 64-bit mode
-    (both thread-local); returns its ``concurrent.futures.Future`` (a :class:`Cancelled` inside ends it
+    """Runs ``fn(*args, **kwargs)`` in a thread of its own with this thread's :func:`cancel_when` checks,
+    :func:`urgency` and 64-bit mode (all thread-local); returns its ``concurrent.futures.Future`` (a :class:`Cancelled` inside ends it
     quietly: the caller's own next call raises it where it matters)."""
     check, before_build = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
+    level = getattr(_CANCEL, "urgency", 0)
     x64 = bool(jax.config.jax_enable_x64)
 
     def job():
-        with cancel_when(check or (lambda: False), before_build), jax.enable_x64(x64):
+        with cancel_when(check or (lambda: False), before_build), urgency(level), jax.enable_x64(x64):
             try:
                 return fn(*args, **kwargs)
             except Cancelled:
@@ -515,4 +574,5 @@ def cached_jit(fn: Callable) -> CachedJit:
 
 
 __all__ = ["beside", "cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit",
-           "device_array", "is_building", "enable", "disable", "folder", "fingerprint", "spans"]
+           "device_array", "is_building", "enable", "disable", "folder", "fingerprint", "spans",
+           "urgency"]

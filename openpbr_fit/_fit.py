@@ -963,10 +963,11 @@ def fit(
                     return fit_candidate(base, layers, *args, **kwargs)
                 # a round's candidate stops as soon as one queued before it reaches the floor: before its
                 # next compiled call, and between the stages of a build (its trace, lowering and compile);
-                # a build of its waits while one queued before it is solving (see _Round.hold_build)
+                # a build of its waits while one queued before it is solving (see _Round.hold_build), and
+                # traces after the builds of those queued before it that wait to trace too (_aot.urgency)
                 seat.begin()
                 try:
-                    with _aot.cancel_when(seat.is_set, seat.hold_build):
+                    with _aot.cancel_when(seat.is_set, seat.hold_build), _aot.urgency(1 + seat.index):
                         return fit_candidate(base, layers, *args, **kwargs)
                 except _aot.Cancelled:
                     say(f"{'+'.join((base,) + tuple(layers)):40s} stopped: a candidate queued before it reached "

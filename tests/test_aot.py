@@ -360,3 +360,68 @@ def test_jit_compiles_with_the_options_and_without_an_unknown_one(monkeypatch):
     g = _aot.jit(lambda x: jnp.cos(x) - 1.0)
     np.testing.assert_allclose(np.asarray(g(x)), np.cos(x) - 1.0, rtol=1e-6, atol=1e-7)
     assert _aot.compiler_options() is None
+
+
+TRACE_LOG = []
+TRACE_HOLD = {}
+
+
+def _held_trace(x, tag):
+    import threading
+    import time
+    TRACE_LOG.append((tag, "begin", time.perf_counter(), threading.get_ident()))
+    hold = TRACE_HOLD.get(tag)
+    if hold is not None:
+        assert hold.wait(30)
+    TRACE_LOG.append((tag, "end", time.perf_counter(), threading.get_ident()))
+    return x * 2.0
+
+
+def test_builds_trace_one_at_a_time_the_most_urgent_first(store):
+    import threading
+    import time
+
+    f = _aot.CachedJit(_held_trace)
+    x = np.ones(3, dtype=np.float32)
+    TRACE_LOG.clear()
+    TRACE_HOLD.clear()
+    TRACE_HOLD["a"] = threading.Event()
+    stop_d = threading.Event()
+    outs = {}
+
+    def build(tag, level, check=lambda: False):
+        def job():
+            try:
+                with _aot.cancel_when(check), _aot.urgency(level):
+                    outs[tag] = np.asarray(f(x, tag))
+            except _aot.Cancelled:
+                outs[tag] = "cancelled"
+        t = threading.Thread(target=job)
+        t.start()
+        return t
+
+    a = build("a", 5)
+    while not TRACE_LOG:
+        time.sleep(0.01)
+    # while "a" traces, three more builds wait for their turn: "c" is the most urgent, "d" is cancelled
+    b, c, d = build("b", 2), build("c", 1), build("d", 0, stop_d.is_set)
+    time.sleep(0.3)
+    assert [e[0] for e in TRACE_LOG] == ["a"]
+    stop_d.set()
+    d.join(30)
+    assert outs["d"] == "cancelled"
+    TRACE_HOLD["a"].set()
+    for t in (a, b, c):
+        t.join(30)
+    assert [(e[0], e[1]) for e in TRACE_LOG] == [("a", "begin"), ("a", "end"), ("c", "begin"), ("c", "end"),
+                                                   ("b", "begin"), ("b", "end")]
+    for tag in "abc":
+        np.testing.assert_allclose(outs[tag], 2.0 * x)
+    # a thread in its turn may take it again (a build inside a build does not wait for itself)
+    with _aot._TURNS.turn():
+        with _aot._TURNS.turn():
+            pass
+    assert _aot._TURNS._owner is None and not _aot._TURNS._waiting
+    # beside() carries the caller's urgency into its thread
+    with _aot.urgency(7):
+        assert _aot.beside(lambda: _aot._CANCEL.urgency).result(30) == 7
