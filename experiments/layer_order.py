@@ -1,14 +1,15 @@
-"""The residual's chromatic share, which orders a layer round, on layered captures of example materials.
+"""What orders a layer round (the residual's chromatic share and grazing excess), on layered captures.
 
     python experiments/layer_order.py [--examples DIR] [--out DIR]
 
 A layer round of the structure search queues the thin film first on a parent whose residual's chromatic
 share (``openpbr_fit._fit._chroma``) exceeds ``FILM_FIRST_CHROMA``, and otherwise after the coat and the
-fuzz.  This script renders 13 layered materials (thin films on metals and dielectrics, coats and fuzz,
+fuzz; it queues the fuzz before the coat on a parent that the data outshine at grazing views by more than
+``FUZZ_FIRST_EXCESS`` (``openpbr_fit._fit._grazing_excess``).  This script renders 13 layered materials (thin films on metals and dielectrics, coats and fuzz,
 white and tinted, on example materials of the specification) like data_synthetic/ (a sphere, 64x64
 pixels, 12 directional lights), once clean and once with 1 % noise, fits each with ``openpbr_fit.fit``
 (the default search) in this process, and reports the better base's chromatic share beside the true and
-the chosen structure.
+the chosen structure, and which layer the round queued first.
 
 Writes DIR/layer_order.md and the README section ``layer-order``.
 """
@@ -64,6 +65,16 @@ def _base_layers(c) -> bool:
     return set(c.layers) <= {"anisotropic", "emission"}
 
 
+def _num(x) -> str:
+    return "n/a" if x is None else f"{x:.3f}"
+
+
+def _expected_first(truth: str) -> str:
+    """The layer a round should queue first for a material of structure ``truth``."""
+    layers = truth.split("+")[1:]
+    return next((l for l in ("thin_film", "fuzz") if l in layers), "coat")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--examples", default=str(ROOT / "tests" / "data" / "openpbr_spec" / "examples"))
@@ -95,16 +106,18 @@ def main(argv=None) -> int:
                             f"{t['thin_film_thickness']:.3f} µm, {t['thin_film_ior']:.2f}")
                 rows.append(dict(name=name, noise=noise, truth=truth, chosen=r.fit_section()["structure"], film=film,
                                  film_ok=film_ok,
-                                 base=better.label, chroma=better.chroma,
-                                 film_first=_fit._layer_order(better.chroma)[0] == "thin_film", wall=wall))
+                                 base=better.label, chroma=better.chroma, grazing=better.grazing_excess,
+                                 first=_fit._layer_order(better.chroma, parent_grazing=better.grazing_excess)[0],
+                                 wall=wall))
                 row = rows[-1]
-                chroma = "n/a" if row["chroma"] is None else f"{row['chroma']:.3f}"
                 print(f"{name:34s} {100 * noise:.0f} %  true {truth:22s} chosen {row['chosen']:22s} "
-                      f"{row['base']:24s} chroma {chroma:>6s}  film first {row['film_first']!s:5s} "
-                      f"{wall:5.1f} s", flush=True)
+                      f"{row['base']:24s} chroma {_num(row['chroma']):>6s}  grazing {_num(row['grazing']):>6s}  "
+                      f"first {row['first']:9s} {wall:5.1f} s", flush=True)
     film = [r["chroma"] for r in rows if "thin_film" in r["truth"] and r["chroma"] is not None]
     other = [r["chroma"] for r in rows if "thin_film" not in r["truth"] and r["chroma"] is not None]
-    right = sum(r["film_first"] == ("thin_film" in r["truth"]) for r in rows)
+    fuzz = [r["grazing"] for r in rows if "fuzz" in r["truth"] and r["grazing"] is not None]
+    coat = [r["grazing"] for r in rows if "coat" in r["truth"] and r["grazing"] is not None]
+    right = sum(r["first"] == _expected_first(r["truth"]) for r in rows)
     lines = [f"Written by `python experiments/layer_order.py`: {len(rows)} captures ({len(CASES)} layered materials "
              f"on example materials, each clean and with 1 % noise, rendered like `data_synthetic/`), fitted "
              "with the default search in one process.",
@@ -112,19 +125,20 @@ def main(argv=None) -> int:
              f"* The better base's chromatic share (`residual_chroma` of its candidate): {min(film):.2f}–{max(film):.2f} "
              f"under a thin film, {min(other):.2f}–{max(other):.2f} under a coat or fuzz; threshold "
              f"`FILM_FIRST_CHROMA` = {_fit.FILM_FIRST_CHROMA}.",
-             f"* The round queued the thin film first exactly where the truth has one in {right} of {len(rows)} captures; "
+             f"* Its grazing excess (`grazing_excess`, the mean of −r at views beyond 60°): "
+             f"{min(fuzz):.3f}–{max(fuzz):.3f} under fuzz, {min(coat):.3f}–{max(coat):.3f} under a coat; threshold "
+             f"`FUZZ_FIRST_EXCESS` = {_fit.FUZZ_FIRST_EXCESS}.",
+             f"* The round queued the true layer first in {right} of {len(rows)} captures; "
              f"the chosen structure is the true one in {sum(r['chosen'] == r['truth'] for r in rows)} of {len(rows)}; "
              f"the film's thickness and IOR are within 2 % of the truth in {sum(bool(r['film_ok']) for r in rows)} of "
              f"the {sum(r['film_ok'] is not None for r in rows)} film captures.",
              "",
              "| capture | noise | true structure | chosen | film: fitted / true | better base | chromatic share | "
-             "film queued first |",
-             "|---|---|---|---|---|---|---|---|"]
+             "grazing excess | queued first |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        chroma = "n/a" if r["chroma"] is None else f"{r['chroma']:.3f}"
         lines.append(f"| {r['name']} | {100 * r['noise']:.0f} % | {r['truth']} | {r['chosen']} | {r['film'] or '-'} | "
-                     f"{r['base']} | "
-                     f"{chroma} | {'yes' if r['film_first'] else 'no'} |")
+                     f"{r['base']} | {_num(r['chroma'])} | {_num(r['grazing'])} | {r['first']} |")
     text = "\n".join(lines)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

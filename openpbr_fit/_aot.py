@@ -136,6 +136,43 @@ class _Turns:
 _TURNS = _Turns()
 
 
+class _Precedence:
+    """A stage (the XLA compile of builds) that a thread enters only while no more urgent thread (of a lower
+    :func:`urgency`) is in it or waiting for it; equally urgent threads are in it together.
+
+    A compile spreads its code generation over the cores, so two at once each took nearly twice as long: the
+    urgent one (a round's leading candidate, or the results of the chosen one) compiles alone, and a later
+    candidate that the round then no longer needs is stopped before it compiles at all.  Candidates that are
+    all needed (the two bases) compile side by side, which was faster than one after the other."""
+
+    def __init__(self):
+        self._cond = threading.Condition()
+        self._levels: Dict[int, int] = {}  # ident -> urgency of the threads in the stage or waiting for it
+
+    @contextlib.contextmanager
+    def stage(self, poll: float = 0.02):
+        me, level = threading.get_ident(), getattr(_CANCEL, "urgency", 0)
+        with self._cond:
+            self._levels[me] = level
+            try:
+                while any(other < level for t, other in self._levels.items() if t != me):
+                    self._cond.wait(poll)
+                    _check_cancelled()
+            except BaseException:
+                del self._levels[me]
+                self._cond.notify_all()
+                raise
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._levels.pop(me, None)
+                self._cond.notify_all()
+
+
+_COMPILES = _Precedence()
+
+
 @contextlib.contextmanager
 def urgency(level: int):
     """Within this block, this thread's builds take their turn to trace (see :class:`_Turns`) after those of
@@ -370,10 +407,11 @@ class CachedJit:
                 traced = jax.jit(flat).trace(*leaves)
                 _check_cancelled()
                 lowered = traced.lower()
-            _check_cancelled()
-            with _not_into_persistent_cache():
-                compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
-                                         lowered.compile)
+            with _COMPILES.stage():
+                _check_cancelled()
+                with _not_into_persistent_cache():
+                    compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
+                                             lowered.compile)
         finally:
             _BUILDING.discard(me)
             _SPANS.append((t0, time.perf_counter(), "build"))

@@ -590,11 +590,43 @@ def _chroma(residual, pairs: Optional[np.ndarray]) -> Optional[float]:
     return min(max(num / den, 0.0), 1.0)
 
 
-def _layer_order(parent_chroma: Optional[float], layers: Sequence[str] = LAYERS) -> Tuple[str, ...]:
-    """The order in which a layer round queues ``layers`` on a parent (see :data:`FILM_FIRST_CHROMA`)."""
-    if parent_chroma is not None and parent_chroma > FILM_FIRST_CHROMA and "thin_film" in layers:
-        return ("thin_film",) + tuple(l for l in layers if l != "thin_film")
-    return tuple(layers)
+FUZZ_FIRST_EXCESS = 0.06
+"""A layer round queues the fuzz before the coat on a parent whose :func:`_grazing_excess` exceeds this.  The
+fuzz lobe brightens the surface towards grazing views, which a base fitted without it leaves too dark there,
+while a coat's misfit lies mostly at its highlight.  ``experiments/layer_order.py`` measures the better base's
+excess on its captures (the coat and fuzz materials, clean and with 1 % noise); the order changes the chosen
+structure only where two candidates reach the floor or the noise in one round."""
+GRAZING_VIEW_COS = 0.5
+"""Samples seen at more than 60° from the normal (cos θo below this) are the grazing views of
+:func:`_grazing_excess`."""
+
+
+def _grazing_excess(residual, wo) -> Optional[float]:
+    """How much brighter the data are than a candidate at grazing views: the mean of −r over the samples with
+    cos θo < :data:`GRAZING_VIEW_COS` (residuals r (n, 3) = (predicted − observed) × the fit's weights, which
+    make them relative), or None without such samples.  Noise averages out of the mean."""
+    r = np.asarray(residual, dtype=float)
+    cos_o = np.asarray(wo, dtype=float).reshape(-1, 3)[:, 2]
+    if r.ndim != 2 or r.shape != (cos_o.shape[0], 3) or not np.all(np.isfinite(r)):
+        return None
+    grazing = cos_o < GRAZING_VIEW_COS
+    if not np.any(grazing):
+        return None
+    return float(-np.mean(r[grazing]))
+
+
+def _layer_order(parent_chroma: Optional[float], layers: Sequence[str] = LAYERS,
+                 parent_grazing: Optional[float] = None) -> Tuple[str, ...]:
+    """The order in which a layer round queues ``layers`` on a parent (see :data:`FILM_FIRST_CHROMA` and
+    :data:`FUZZ_FIRST_EXCESS`)."""
+    order = list(layers)
+    if parent_grazing is not None and parent_grazing > FUZZ_FIRST_EXCESS and "fuzz" in order and "coat" in order:
+        order.remove("fuzz")
+        order.insert(order.index("coat"), "fuzz")
+    if parent_chroma is not None and parent_chroma > FILM_FIRST_CHROMA and "thin_film" in order:
+        order.remove("thin_film")
+        order.insert(0, "thin_film")
+    return tuple(order)
 
 
 # ------------------------------------------------------------------------------------------ result
@@ -624,6 +656,9 @@ class Candidate:
     chroma: Optional[float] = None
     """The chromatic share of its residual on the search's subset (:func:`_chroma`), which orders the layer
     round that extends it (None where it has no smooth part, or for the refine)."""
+    grazing_excess: Optional[float] = None
+    """How much brighter the data are than it at grazing views, on the search's subset (:func:`_grazing_excess`),
+    which orders the layer round after it (see :data:`FUZZ_FIRST_EXCESS`)."""
 
     @property
     def label(self) -> str:
@@ -695,6 +730,7 @@ class FitResult:
                      **({"within_rounding": round(c.within_rounding, 5), "rounding_excess": round(c.rounding_excess, 5)}
                         if c.within_rounding is not None else {}),
                      **({"residual_chroma": round(c.chroma, 4)} if c.chroma is not None else {}),
+                     **({"grazing_excess": round(c.grazing_excess, 4)} if c.grazing_excess is not None else {}),
                      ends_search=c.ends_search)
                 for c in self.candidates
             ],
@@ -1119,7 +1155,8 @@ def fit(
             if ends:
                 prebuild(key, s, part, v_start, u)
             cand = Candidate(base, tuple(layers), cost, k, bic, ok, steps, time.perf_counter() - t0, why, white,
-                             within, excess, ends, _chroma(r_search, pairs_search) if searched else None)
+                             within, excess, ends, _chroma(r_search, pairs_search) if searched else None,
+                             _grazing_excess(r_search, data["wo"]) if searched else None)
             if final:
                 fitted[key] = dict(u=u, part=part, problem=problem, frozen_why=frozen_why, structure=s, jtj=jtj,
                                    start=v_start)
@@ -1258,8 +1295,9 @@ def fit(
                 # anisotropy is part of each base (an isotropic truth ends on its bound 0 and is dropped
                 # below), and so is emission when unlit pixels glow
                 base_layers = ("anisotropic",) + (("emission",) if emitting else ())
-                # candidates of one round are independent: they run in threads, so that their XLA compiles
-                # (single-threaded, most of a cold fit's time) overlap
+                # candidates of one round are independent: they run in threads, so that their builds (most of
+                # a cold fit's time) overlap; both bases are needed, so their XLA compiles run side by side
+                # (the same urgency: see _aot._Precedence)
                 bases = list(pool.map(lambda b: run_candidate(b, tuple(sorted(base_layers)), start, rough_starts,
                                                               from_data=True), ("dielectric", "metal")))
                 # metalness 0 is the specification's default: a metal must score better by the margin, and
@@ -1295,7 +1333,7 @@ def fit(
                     jobs = []
                     for parent in parents:
                         warm = values_of((parent.base, tuple(sorted(parent.layers))))
-                        jobs += [(parent, layer, warm) for layer in _layer_order(parent.chroma)
+                        jobs += [(parent, layer, warm) for layer in _layer_order(parent.chroma, parent_grazing=parent.grazing_excess)
                                  if layer not in parent.layers and (layer != "emission" or emitting)]
                     rnd = _Round(len(jobs))
                     futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
@@ -1634,8 +1672,9 @@ class _Round:
         In a warm process every candidate loads its executables from disk and the round's solves end
         within a second or two: a later candidate whose executable is missing (a cold run stopped it
         before it was built) would otherwise trace and compile it beside those solves and slow them, and
-        then likely be stopped.  In a cold round the candidates' XLA compiles overlap in the threads, as
-        they should: there nothing waits."""
+        then likely be stopped.  In a cold round nothing waits here; the builds themselves take turns by
+        queue position (``_aot.urgency``: one trace at a time, and a compile waits while an earlier
+        candidate's runs)."""
         while True:
             if self.reached_before(j):
                 raise _aot.Cancelled()

@@ -425,3 +425,44 @@ def test_builds_trace_one_at_a_time_the_most_urgent_first(store):
     # beside() carries the caller's urgency into its thread
     with _aot.urgency(7):
         assert _aot.beside(lambda: _aot._CANCEL.urgency).result(30) == 7
+
+
+def test_a_compile_waits_while_a_more_urgent_one_is_under_way():
+    import threading
+    import time
+
+    stage = _aot._Precedence()
+    log, inside = [], threading.Event()
+    release = threading.Event()
+
+    def enter(tag, level, hold=None, check=lambda: False):
+        def job():
+            try:
+                with _aot.cancel_when(check), _aot.urgency(level), stage.stage():
+                    log.append((tag, "in"))
+                    if hold is not None:
+                        inside.set()
+                        assert hold.wait(30)
+                    log.append((tag, "out"))
+            except _aot.Cancelled:
+                log.append((tag, "cancelled"))
+        t = threading.Thread(target=job)
+        t.start()
+        return t
+
+    urgent = enter("urgent", 1, hold=release)
+    assert inside.wait(30)
+    peer = enter("peer", 1)  # as urgent: in the stage beside it
+    peer.join(30)
+    stop = threading.Event()
+    later, dropped = enter("later", 2), enter("dropped", 3, check=stop.is_set)
+    time.sleep(0.3)
+    assert ("later", "in") not in log and ("dropped", "in") not in log
+    stop.set()
+    dropped.join(30)
+    release.set()
+    urgent.join(30)
+    later.join(30)
+    assert log.index(("peer", "out")) < log.index(("urgent", "out")) < log.index(("later", "in"))
+    assert ("dropped", "cancelled") in log and ("dropped", "in") not in log
+    assert not stage._levels

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import openpbr_fit as opf
-from openpbr_fit._fit import FILM_FIRST_CHROMA, LAYER_MIN_GAIN, ROUNDING_SHARE, SEARCH_PAIRS
+from openpbr_fit._fit import FILM_FIRST_CHROMA, FUZZ_FIRST_EXCESS, LAYER_MIN_GAIN, ROUNDING_SHARE, SEARCH_PAIRS
 
 DATA = Path(__file__).resolve().parents[1] / "data_synthetic"
 LAYER_OF = {"coat_weight": "coat", "fuzz_weight": "fuzz", "thin_film_weight": "thin_film",
@@ -55,6 +55,8 @@ def test_search_picks_the_true_structure(name):
     if layers:  # the better base's residual is chromatic under a thin film only (see _fit.FILM_FIRST_CHROMA)
         better = min((c for c in r.candidates if set(c.layers) <= {"anisotropic", "emission"}), key=lambda c: c.bic)
         assert (better.chroma > FILM_FIRST_CHROMA) == ("thin_film" in layers), better.chroma
+        if "thin_film" not in layers:  # ... and the data outshine it at grazing views under fuzz only
+            assert (better.grazing_excess > FUZZ_FIRST_EXCESS) == ("fuzz" in layers), better.grazing_excess
     # a layer the search tried and removed leaves no fitted inputs behind: they are disabled, not free
     assert not set(r.free) & set(r.disabled), set(r.free) & set(r.disabled)
     assert not set(r.std_errors) & set(r.disabled)
@@ -162,6 +164,25 @@ def test_a_round_queues_the_thin_film_first_on_a_chromatic_residual():
     first = _layer_order(FILM_FIRST_CHROMA + 0.01)
     assert first[0] == "thin_film" and sorted(first) == sorted(LAYERS)
     assert _layer_order(0.9, ("coat", "fuzz")) == ("coat", "fuzz")
+
+
+def test_a_round_queues_the_fuzz_before_the_coat_where_grazing_views_are_too_dark():
+    from openpbr_fit._fit import LAYERS, _grazing_excess, _layer_order
+
+    assert _layer_order(None, parent_grazing=FUZZ_FIRST_EXCESS) == LAYERS
+    order = _layer_order(None, parent_grazing=FUZZ_FIRST_EXCESS + 0.01)
+    assert order.index("fuzz") < order.index("coat") and sorted(order) == sorted(LAYERS)
+    both = _layer_order(FILM_FIRST_CHROMA + 0.1, parent_grazing=1.0)
+    assert both[:3] == ("thin_film", "fuzz", "coat")
+    assert _layer_order(None, ("coat", "thin_film"), parent_grazing=1.0) == ("coat", "thin_film")
+    # the mean of -r over the views beyond 60 degrees; noise averages out
+    rng = np.random.default_rng(4)
+    theta = np.radians(rng.uniform(0.0, 89.0, 4000))
+    wo = np.stack([np.sin(theta), np.zeros_like(theta), np.cos(theta)], axis=-1)
+    r = np.where((theta > np.radians(60.0))[:, None], -0.12, 0.05) + 0.01 * rng.normal(size=(4000, 3))
+    assert _grazing_excess(r, wo) == pytest.approx(0.12, abs=0.002)
+    assert _grazing_excess(r[theta < 1.0], wo[theta < 1.0]) is None  # no grazing view
+    assert _grazing_excess(np.full_like(r, np.nan), wo) is None
 
 
 def test_search_subset_of_a_large_capture_holds_neighbour_pairs():
