@@ -78,17 +78,21 @@ _BUILDING: set = set()
 
 
 @contextlib.contextmanager
-def cancel_when(check: Callable[[], bool], before_build: Optional[Callable[[], None]] = None):
+def cancel_when(check: Callable[[], bool], before_build: Optional[Callable[[], None]] = None,
+                hold_compile: Optional[Callable[[], bool]] = None):
     """Within this block, in this thread, a compiled function's call (and each stage of a build) first asks
     ``check()`` and raises :class:`Cancelled` when it is true.  An XLA compile cannot be interrupted once
     begun; this stops the work of a thread before its next trace, lowering, compile or run.
-    ``before_build()``, when given, is called before a build begins: it may wait, or raise Cancelled."""
-    previous = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
-    _CANCEL.check, _CANCEL.before_build = check, before_build
+    ``before_build()``, when given, is called before a build begins: it may wait, or raise Cancelled.
+    ``hold_compile()``, when given, holds a build's XLA compile back while it returns True (see
+    :class:`_Precedence`)."""
+    previous = (getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None),
+                getattr(_CANCEL, "hold_compile", None))
+    _CANCEL.check, _CANCEL.before_build, _CANCEL.hold_compile = check, before_build, hold_compile
     try:
         yield
     finally:
-        _CANCEL.check, _CANCEL.before_build = previous
+        _CANCEL.check, _CANCEL.before_build, _CANCEL.hold_compile = previous
 
 
 class _Turns:
@@ -152,10 +156,11 @@ class _Precedence:
     @contextlib.contextmanager
     def stage(self, poll: float = 0.02):
         me, level = threading.get_ident(), getattr(_CANCEL, "urgency", 0)
+        hold = getattr(_CANCEL, "hold_compile", None) or (lambda: False)
         with self._cond:
             self._levels[me] = level
             try:
-                while any(other < level for t, other in self._levels.items() if t != me):
+                while any(other < level for t, other in self._levels.items() if t != me) or hold():
                     self._cond.wait(poll)
                     _check_cancelled()
             except BaseException:
@@ -553,11 +558,12 @@ def beside(fn: Callable[..., Any], *args, **kwargs):
     :func:`urgency` and 64-bit mode (all thread-local); returns its ``concurrent.futures.Future`` (a :class:`Cancelled` inside ends it
     quietly: the caller's own next call raises it where it matters)."""
     check, before_build = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
+    hold_compile = getattr(_CANCEL, "hold_compile", None)
     level = getattr(_CANCEL, "urgency", 0)
     x64 = bool(jax.config.jax_enable_x64)
 
     def job():
-        with cancel_when(check or (lambda: False), before_build), urgency(level), jax.enable_x64(x64):
+        with cancel_when(check or (lambda: False), before_build, hold_compile), urgency(level), jax.enable_x64(x64):
             try:
                 return fn(*args, **kwargs)
             except Cancelled:

@@ -1003,7 +1003,8 @@ def fit(
                 # traces after the builds of those queued before it that wait to trace too (_aot.urgency)
                 seat.begin()
                 try:
-                    with _aot.cancel_when(seat.is_set, seat.hold_build), _aot.urgency(1 + seat.index):
+                    with _aot.cancel_when(seat.is_set, seat.hold_build, seat.running_before), \
+                            _aot.urgency(1 + seat.index):
                         return fit_candidate(base, layers, *args, **kwargs)
                 except _aot.Cancelled:
                     say(f"{'+'.join((base,) + tuple(layers)):40s} stopped: a candidate queued before it reached "
@@ -1673,8 +1674,8 @@ class _Round:
         within a second or two: a later candidate whose executable is missing (a cold run stopped it
         before it was built) would otherwise trace and compile it beside those solves and slow them, and
         then likely be stopped.  In a cold round nothing waits here; the builds themselves take turns by
-        queue position (``_aot.urgency``: one trace at a time, and a compile waits while an earlier
-        candidate's runs)."""
+        queue position (``_aot.urgency``: one trace at a time), and a candidate's XLA compile waits while
+        one queued before it is running (``_Seat.running_before``)."""
         while True:
             if self.reached_before(j):
                 raise _aot.Cancelled()
@@ -1718,6 +1719,11 @@ class _Seat:
 
     def hold_build(self) -> None:
         self.round.hold_build(self.index)
+
+    def running_before(self) -> bool:
+        """Whether a candidate queued before this one is running (its XLA compiles wait then: the round's first
+        candidates most often decide it, and a later one is then stopped before it has compiled)."""
+        return self.round.running_before(self.index)
 
     def leads(self) -> bool:
         """Whether no candidate queued before this one is running (its work is on the round's critical path)."""

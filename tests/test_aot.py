@@ -466,3 +466,18 @@ def test_a_compile_waits_while_a_more_urgent_one_is_under_way():
     assert log.index(("peer", "out")) < log.index(("urgent", "out")) < log.index(("later", "in"))
     assert ("dropped", "cancelled") in log and ("dropped", "in") not in log
     assert not stage._levels
+    # a thread's own hold_compile() keeps it out while it says so (a round's candidate, while one queued
+    # before it runs), whatever the urgencies
+    held, entered = threading.Event(), threading.Event()
+
+    def waiting():
+        with _aot.cancel_when(lambda: False, None, lambda: not held.is_set()), stage.stage():
+            entered.set()
+
+    t = threading.Thread(target=waiting)
+    t.start()
+    assert not entered.wait(0.3)
+    held.set()
+    assert entered.wait(30)
+    t.join(30)
+    assert not stage._levels
