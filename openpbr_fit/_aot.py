@@ -78,21 +78,17 @@ _BUILDING: set = set()
 
 
 @contextlib.contextmanager
-def cancel_when(check: Callable[[], bool], before_build: Optional[Callable[[], None]] = None,
-                hold_compile: Optional[Callable[[], bool]] = None):
+def cancel_when(check: Callable[[], bool], before_build: Optional[Callable[[], None]] = None):
     """Within this block, in this thread, a compiled function's call (and each stage of a build) first asks
     ``check()`` and raises :class:`Cancelled` when it is true.  An XLA compile cannot be interrupted once
     begun; this stops the work of a thread before its next trace, lowering, compile or run.
-    ``before_build()``, when given, is called before a build begins: it may wait, or raise Cancelled.
-    ``hold_compile()``, when given, holds a build's XLA compile back while it returns True (see
-    :class:`_Precedence`)."""
-    previous = (getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None),
-                getattr(_CANCEL, "hold_compile", None))
-    _CANCEL.check, _CANCEL.before_build, _CANCEL.hold_compile = check, before_build, hold_compile
+    ``before_build()``, when given, is called before a build begins: it may wait, or raise Cancelled."""
+    previous = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
+    _CANCEL.check, _CANCEL.before_build = check, before_build
     try:
         yield
     finally:
-        _CANCEL.check, _CANCEL.before_build, _CANCEL.hold_compile = previous
+        _CANCEL.check, _CANCEL.before_build = previous
 
 
 class _Turns:
@@ -140,42 +136,6 @@ class _Turns:
 _TURNS = _Turns()
 
 
-class _Precedence:
-    """A stage (the XLA compile of builds) that a thread enters only while no more urgent thread (of a lower
-    :func:`urgency`) is in it or waiting for it; equally urgent threads are in it together.
-
-    A compile spreads its code generation over the cores, so two at once each took nearly twice as long: the
-    urgent one (a round's leading candidate, or the results of the chosen one) compiles alone, and a later
-    candidate that the round then no longer needs is stopped before it compiles at all.  Candidates that are
-    all needed (the two bases) compile side by side, which was faster than one after the other."""
-
-    def __init__(self):
-        self._cond = threading.Condition()
-        self._levels: Dict[int, int] = {}  # ident -> urgency of the threads in the stage or waiting for it
-
-    @contextlib.contextmanager
-    def stage(self, poll: float = 0.02):
-        me, level = threading.get_ident(), getattr(_CANCEL, "urgency", 0)
-        hold = getattr(_CANCEL, "hold_compile", None) or (lambda: False)
-        with self._cond:
-            self._levels[me] = level
-            try:
-                while any(other < level for t, other in self._levels.items() if t != me) or hold():
-                    self._cond.wait(poll)
-                    _check_cancelled()
-            except BaseException:
-                del self._levels[me]
-                self._cond.notify_all()
-                raise
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._levels.pop(me, None)
-                self._cond.notify_all()
-
-
-_COMPILES = _Precedence()
 
 
 @contextlib.contextmanager
@@ -340,8 +300,11 @@ class _Entry:
 class CachedJit:
     """``equinox.filter_jit(fn)``, with the compiled executables also kept on disk (see the module)."""
 
-    def __init__(self, fn: Callable):
+    def __init__(self, fn: Callable, light: bool = False):
         self._fn = fn
+        self._light = light
+        """A function of a few operations (packing parameters, a step's small linear algebra): its builds take
+        no turns (see :class:`_Turns`), which would only make them wait for a model's."""
         self._jit = eqx.filter_jit(fn, compiler_options=compiler_options())
         self._plain_jit = eqx.filter_jit(fn)
         self._name = f"{fn.__module__}.{fn.__qualname__}"
@@ -407,16 +370,15 @@ class CachedJit:
         t0 = time.perf_counter()
         _BUILDING.add(me)
         try:
-            with _TURNS.turn():
+            with contextlib.nullcontext() if self._light else _TURNS.turn():
                 _check_cancelled()
                 traced = jax.jit(flat).trace(*leaves)
                 _check_cancelled()
                 lowered = traced.lower()
-            with _COMPILES.stage():
-                _check_cancelled()
-                with _not_into_persistent_cache():
-                    compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
-                                             lowered.compile)
+            _check_cancelled()
+            with _not_into_persistent_cache():
+                compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
+                                         lowered.compile)
         finally:
             _BUILDING.discard(me)
             _SPANS.append((t0, time.perf_counter(), "build"))
@@ -558,12 +520,11 @@ def beside(fn: Callable[..., Any], *args, **kwargs):
     :func:`urgency` and 64-bit mode (all thread-local); returns its ``concurrent.futures.Future`` (a :class:`Cancelled` inside ends it
     quietly: the caller's own next call raises it where it matters)."""
     check, before_build = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
-    hold_compile = getattr(_CANCEL, "hold_compile", None)
     level = getattr(_CANCEL, "urgency", 0)
     x64 = bool(jax.config.jax_enable_x64)
 
     def job():
-        with cancel_when(check or (lambda: False), before_build, hold_compile), urgency(level), jax.enable_x64(x64):
+        with cancel_when(check or (lambda: False), before_build), urgency(level), jax.enable_x64(x64):
             try:
                 return fn(*args, **kwargs)
             except Cancelled:
@@ -612,9 +573,11 @@ def _count_slots(tree) -> int:
     return sum(isinstance(x, _Slot) for x in jax.tree_util.tree_leaves(tree, is_leaf=lambda x: isinstance(x, _Slot)))
 
 
-def cached_jit(fn: Callable) -> CachedJit:
-    """Decorator: see :class:`CachedJit`."""
-    return CachedJit(fn)
+def cached_jit(fn: Optional[Callable] = None, *, light: bool = False):
+    """Decorator: see :class:`CachedJit` (``@cached_jit`` or ``@cached_jit(light=True)``)."""
+    if fn is None:
+        return lambda f: CachedJit(f, light=light)
+    return CachedJit(fn, light=light)
 
 
 __all__ = ["beside", "cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit",

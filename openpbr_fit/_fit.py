@@ -406,18 +406,18 @@ _NO_PARTITION = Partition((), {})
 structure and shape then serves the film's grid and the results, whatever their partitions."""
 
 
-@cached_jit
+@cached_jit(light=True)
 def _packed(partition: Partition, values, dtype: str):
     """``partition.pack`` compiled (host-side eager calls would compile each primitive anew per process)."""
     return partition.pack(values, dtype=jnp.dtype(dtype))
 
 
-@cached_jit
+@cached_jit(light=True)
 def _unpacked(partition: Partition, u):
     return partition.unpack(u)
 
 
-@cached_jit
+@cached_jit(light=True)
 def _dx_du(partition: Partition, u):
     """The diagonal of d(parameter values)/du (each entry of u maps to one value)."""
     def flat(y):
@@ -1003,8 +1003,7 @@ def fit(
                 # traces after the builds of those queued before it that wait to trace too (_aot.urgency)
                 seat.begin()
                 try:
-                    with _aot.cancel_when(seat.is_set, seat.hold_build, seat.running_before), \
-                            _aot.urgency(1 + seat.index):
+                    with _aot.cancel_when(seat.is_set, seat.hold_build), _aot.urgency(1 + seat.index):
                         return fit_candidate(base, layers, *args, **kwargs)
                 except _aot.Cancelled:
                     say(f"{'+'.join((base,) + tuple(layers)):40s} stopped: a candidate queued before it reached "
@@ -1297,8 +1296,8 @@ def fit(
                 # below), and so is emission when unlit pixels glow
                 base_layers = ("anisotropic",) + (("emission",) if emitting else ())
                 # candidates of one round are independent: they run in threads, so that their builds (most of
-                # a cold fit's time) overlap; both bases are needed, so their XLA compiles run side by side
-                # (the same urgency: see _aot._Precedence)
+                # a cold fit's time) overlap: one's trace (which holds the GIL, see _aot.urgency) beside another's
+                # XLA compile
                 bases = list(pool.map(lambda b: run_candidate(b, tuple(sorted(base_layers)), start, rough_starts,
                                                               from_data=True), ("dielectric", "metal")))
                 # metalness 0 is the specification's default: a metal must score better by the margin, and
@@ -1674,8 +1673,7 @@ class _Round:
         within a second or two: a later candidate whose executable is missing (a cold run stopped it
         before it was built) would otherwise trace and compile it beside those solves and slow them, and
         then likely be stopped.  In a cold round nothing waits here; the builds themselves take turns by
-        queue position (``_aot.urgency``: one trace at a time), and a candidate's XLA compile waits while
-        one queued before it is running (``_Seat.running_before``)."""
+        queue position (``_aot.urgency``: one trace at a time)."""
         while True:
             if self.reached_before(j):
                 raise _aot.Cancelled()
@@ -1720,10 +1718,6 @@ class _Seat:
     def hold_build(self) -> None:
         self.round.hold_build(self.index)
 
-    def running_before(self) -> bool:
-        """Whether a candidate queued before this one is running (its XLA compiles wait then: the round's first
-        candidates most often decide it, and a later one is then stopped before it has compiled)."""
-        return self.round.running_before(self.index)
 
     def leads(self) -> bool:
         """Whether no candidate queued before this one is running (its work is on the round's critical path)."""

@@ -254,12 +254,12 @@ def solve(residual_fn, y0, args=None, solver: str = "lm", max_steps: int = 200, 
     return optx.least_squares(residual_fn, opt, y0, args, options, max_steps=max_steps, throw=False)
 
 
-@cached_jit
+@cached_jit(light=True)
 def _proposal(y, jtj, jtr, lam, box, max_step: float, diag_floor: float):
     return lm_proposal(y, jtj, jtr, lam, box, max_step, diag_floor)
 
 
-@cached_jit
+@cached_jit(light=True)
 def _judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m,
                rtol: float, gtol: float, lambda_max: float):
     return lm_judgement(first, chol_ok, delta, cost, jtj, jtr, cost_try, jtr_try, lam, nu, m,
