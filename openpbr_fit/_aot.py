@@ -136,8 +136,6 @@ class _Turns:
 _TURNS = _Turns()
 
 
-
-
 @contextlib.contextmanager
 def urgency(level: int):
     """Within this block, this thread's builds take their turn to trace (see :class:`_Turns`) after those of
@@ -302,9 +300,9 @@ class CachedJit:
 
     def __init__(self, fn: Callable, light: bool = False):
         self._fn = fn
+        # light: a function of a few operations (packing parameters, a step's small linear algebra); its builds
+        # take no turns (see _Turns), which would only make them wait for a model's
         self._light = light
-        """A function of a few operations (packing parameters, a step's small linear algebra): its builds take
-        no turns (see :class:`_Turns`), which would only make them wait for a model's."""
         self._jit = eqx.filter_jit(fn, compiler_options=compiler_options())
         self._plain_jit = eqx.filter_jit(fn)
         self._name = f"{fn.__module__}.{fn.__qualname__}"
@@ -517,8 +515,8 @@ class CachedJit:
 
 def beside(fn: Callable[..., Any], *args, **kwargs):
     """Runs ``fn(*args, **kwargs)`` in a thread of its own with this thread's :func:`cancel_when` checks,
-    :func:`urgency` and 64-bit mode (all thread-local); returns its ``concurrent.futures.Future`` (a :class:`Cancelled` inside ends it
-    quietly: the caller's own next call raises it where it matters)."""
+    :func:`urgency` and 64-bit mode (all thread-local); returns its ``concurrent.futures.Future`` (a
+    :class:`Cancelled` inside ends it quietly: the caller's own next call raises it where it matters)."""
     check, before_build = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
     level = getattr(_CANCEL, "urgency", 0)
     x64 = bool(jax.config.jax_enable_x64)

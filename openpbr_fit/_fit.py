@@ -1035,8 +1035,8 @@ def fit(
             s = structure_of(values0)
 
             def problem_at(v: Mapping[str, Any]):
-                """(partition, problem, u0) of a start at the values v, kept off the free parameters' bounds
-                (frozen values stay exactly as given)."""
+                """(values, partition, problem, u0) of a start at the values v, the free parameters kept off
+                their bounds (frozen values stay exactly as given)."""
                 v = {k: (x if k not in fr else tuple(_clip_start(k, x)) if PARAMETERS[k].type == "color3"
                          else float(_clip_start(k, x))) for k, x in v.items()}
                 part = Partition(fr, {k: x for k, x in _as_dtype_values(v, jdt).items() if k not in fr})
@@ -1333,7 +1333,8 @@ def fit(
                     jobs = []
                     for parent in parents:
                         warm = values_of((parent.base, tuple(sorted(parent.layers))))
-                        jobs += [(parent, layer, warm) for layer in _layer_order(parent.chroma, parent_grazing=parent.grazing_excess)
+                        order = _layer_order(parent.chroma, parent_grazing=parent.grazing_excess)
+                        jobs += [(parent, layer, warm) for layer in order
                                  if layer not in parent.layers and (layer != "emission" or emitting)]
                     rnd = _Round(len(jobs))
                     futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
@@ -1717,7 +1718,6 @@ class _Seat:
 
     def hold_build(self) -> None:
         self.round.hold_build(self.index)
-
 
     def leads(self) -> bool:
         """Whether no candidate queued before this one is running (its work is on the round's critical path)."""
