@@ -96,14 +96,45 @@ class _Turns:
     most urgent first (see :func:`urgency`); a thread in its turn may build again inside it (reentrant).
 
     Two threads tracing at once only take turns on the GIL, so both traces end late; one after the other,
-    the first one's XLA compile (which releases the GIL) overlaps the second one's trace."""
+    the first one's XLA compile (which releases the GIL) overlaps the second one's trace.
+
+    An urgency level can be announced before its thread starts (:func:`announce`): until that thread
+    arrives (asks for a turn, or runs a compiled function it did not have to build) or its
+    :func:`announced` block ends, threads of a higher level wait for their first turn too.  Without it,
+    the order of two threads started together would be decided by whichever asked first."""
 
     def __init__(self):
-        self._cond = threading.Condition()
+        self._cond = threading.Condition(threading.RLock())
         self._owner: Optional[int] = None
         self._depth = 0
         self._waiting: list = []  # (urgency, arrival) of the threads waiting for a turn
         self._arrivals = 0
+        self._announced: Dict[int, int] = {}  # urgency level -> threads announced that have not arrived
+
+    def announce(self, level: int) -> "Announcement":
+        with self._cond:
+            self._announced[level] = self._announced.get(level, 0) + 1
+        return Announcement(self, level)
+
+    def arrive(self) -> None:
+        """This thread's announcement (if any) no longer holds the others."""
+        token = getattr(_CANCEL, "announced", None)
+        if token is not None:
+            _CANCEL.announced = None
+            token.withdraw()
+
+    def _withdraw(self, level: int) -> None:
+        with self._cond:
+            n = self._announced.get(level, 0) - 1
+            if n > 0:
+                self._announced[level] = n
+            else:
+                self._announced.pop(level, None)
+            self._cond.notify_all()
+
+    def _blocked(self, ticket) -> bool:
+        return (self._owner is not None or min(self._waiting) != ticket
+                or any(level < ticket[0] for level in self._announced))
 
     @contextlib.contextmanager
     def turn(self, poll: float = 0.02):
@@ -115,8 +146,12 @@ class _Turns:
                 self._arrivals += 1
                 ticket = (getattr(_CANCEL, "urgency", 0), self._arrivals)
                 self._waiting.append(ticket)
+                token = getattr(_CANCEL, "announced", None)
+                if token is not None:  # this thread has arrived: it is in the queue now
+                    _CANCEL.announced = None
+                    token.withdraw()  # (the condition's lock is reentrant)
                 try:
-                    while self._owner is not None or min(self._waiting) != ticket:
+                    while self._blocked(ticket):
                         self._cond.wait(poll)
                         _check_cancelled()
                 finally:
@@ -133,6 +168,23 @@ class _Turns:
                     self._cond.notify_all()
 
 
+class Announcement:
+    """A thread of an urgency level announced before it starts (:func:`announce`); ``withdraw()`` (once,
+    any later call does nothing) ends it."""
+
+    def __init__(self, turns: _Turns, level: int):
+        self._turns, self.level = turns, level
+        self._lock = threading.Lock()
+        self._open = True
+
+    def withdraw(self) -> None:
+        with self._lock:
+            if not self._open:
+                return
+            self._open = False
+        self._turns._withdraw(self.level)
+
+
 _TURNS = _Turns()
 
 
@@ -146,6 +198,26 @@ def urgency(level: int):
         yield
     finally:
         _CANCEL.urgency = previous
+
+
+def announce(level: int) -> Announcement:
+    """Announces a thread of this urgency ``level`` that is about to start (e.g. a round's candidate, from
+    the thread that submits it): see :class:`_Turns`.  The thread runs inside ``announced(token)``; whoever
+    may drop the thread before it starts (a cancelled future) withdraws the token."""
+    return _TURNS.announce(level)
+
+
+@contextlib.contextmanager
+def announced(token: Announcement):
+    """The block of the thread announced by ``token``: the announcement ends when the thread first asks for
+    a turn or runs a compiled function it did not have to build, or at the latest when the block ends."""
+    previous = getattr(_CANCEL, "announced", None)
+    _CANCEL.announced = token
+    try:
+        yield
+    finally:
+        token.withdraw()
+        _CANCEL.announced = previous
 
 
 def _check_cancelled() -> None:
@@ -441,6 +513,8 @@ class CachedJit:
                 entry = self._load(path, len(leaves)) if path.exists() else None
                 outs = None
                 if entry is not None:
+                    if not self._light:
+                        _TURNS.arrive()  # loaded: this thread is not about to build
                     try:  # the first run of a loaded executable is checked: a bad one is rebuilt
                         outs = jax.block_until_ready(entry.compiled(*leaves))
                     except Exception:
@@ -453,6 +527,8 @@ class CachedJit:
             if outs is None:
                 outs = entry.compiled(*leaves)
         else:
+            if not self._light:
+                _TURNS.arrive()
             outs = entry.compiled(*leaves)
         return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
                                       is_leaf=lambda x: isinstance(x, _Slot))
@@ -486,6 +562,7 @@ class CachedJit:
                 if pending is None:
                     mine = self._pending[key] = threading.Event()
                     return None, mine
+            _TURNS.arrive()  # (never hold the others while waiting for one of them)
             pending.wait()  # then in memory, or (that thread was stopped) this one's to do
 
     def _release(self, key: str, mine: threading.Event) -> None:

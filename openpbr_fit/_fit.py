@@ -383,6 +383,23 @@ def _solve_in_pieces(problem: _Problem, u0, steps: int, solver: str, max_steps: 
         say(f"  {label}: step {done}, cost {cost:.4g}, {time.perf_counter() - t0:.1f} s")
 
 
+def _halving(runs: Sequence[Tuple], go_on: Callable[[Tuple], Tuple], at_floor: Optional[float]) -> List[Tuple]:
+    """The second stage of successive halving: ``runs`` (each ``(solve result, ...)``, the result's [1] its
+    cost and [2] whether it converged) sorted by cost; the best quarter of them (at least two) go on
+    (``go_on(run)``, unless converged already), in order, and come back sorted by cost.
+
+    Once one of them ends at or below ``at_floor`` (the subset's cost at the floor, when a refine on every
+    sample follows), the rest are not run: no start can beat it by the BIC's margin there, and the refine
+    goes on from it.  (On the clean coated capture the coat's second start took 16 steps after the first
+    had reached the floor.)"""
+    kept: List[Tuple] = []
+    for run in runs[:max(2, len(runs) // 4)]:
+        if at_floor is not None and any(k[0][1] <= at_floor for k in kept):
+            break
+        kept.append(run if run[0][2] else go_on(run))
+    return sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
+
+
 def _prepare_solve(problem: _Problem, u0, solver: str, max_steps: int, rtol: float, atol: float, dtype) -> None:
     """Builds the ``_run`` that :func:`_solve_in_pieces` with these arguments calls (its budget and damping
     are traced: any values), without running it (``CachedJit.prepare``)."""
@@ -1000,10 +1017,12 @@ def fit(
                 # a round's candidate stops as soon as one queued before it reaches the floor: before its
                 # next compiled call, and between the stages of a build (its trace, lowering and compile);
                 # a build of its waits while one queued before it is solving (see _Round.hold_build), and
-                # traces after the builds of those queued before it that wait to trace too (_aot.urgency)
+                # traces after the builds of those queued before it that wait to trace too (_aot.urgency) or
+                # have not yet asked (_aot.announced)
                 seat.begin()
                 try:
-                    with _aot.cancel_when(seat.is_set, seat.hold_build), _aot.urgency(1 + seat.index):
+                    with _aot.cancel_when(seat.is_set, seat.hold_build), _aot.urgency(1 + seat.index), \
+                            _aot.announced(kwargs.pop("announced")):
                         return fit_candidate(base, layers, *args, **kwargs)
                 except _aot.Cancelled:
                     say(f"{'+'.join((base,) + tuple(layers)):40s} stopped: a candidate queued before it reached "
@@ -1070,6 +1089,8 @@ def fit(
             screener = "lm" if screen else solver
             label = "+".join((base,) + tuple(layers)) + (" (all samples)" if final else "")
             cancelled = (lambda: False) if final or round_over is None else round_over.is_set
+            # the subset's cost at the floor; a refine on every sample follows a coarse search's choice
+            at_floor = 0.5 * m_data * variance_floor if coarse and not final else None
             normal_all = None  # the normal equations at u over every sample, when the noise test computed them
 
             shapes = []  # (partition, values, u) of this candidate's first start: what its results' functions take
@@ -1110,15 +1131,14 @@ def fit(
             # more steps, then the best of those goes on to convergence
             runs.sort(key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
             if screen and len(runs) > 2 and not cancelled():
-                kept = []
-                for run, part, problem, v in runs[:max(2, len(runs) // 4)]:
-                    if not run[2]:
-                        u, cost, ok, n, jtj, lam, _, _ = run
-                        more = _solve_in_pieces(problem, u, 2 * SCREEN_STEPS, screener, max_steps, tol_r, tol_a,
-                                                jdt, None, say, lam, cancelled, floor_watch)
-                        run = more[:3] + (n + more[3],) + more[4:]
-                    kept.append((run, part, problem, v))
-                runs = sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
+                def go_on(entry):
+                    run, part, problem, v = entry
+                    u, cost, ok, n, jtj, lam, _, _ = run
+                    more = _solve_in_pieces(problem, u, 2 * SCREEN_STEPS, screener, max_steps, tol_r, tol_a,
+                                            jdt, None, say, lam, cancelled, floor_watch)
+                    return (more[:3] + (n + more[3],) + more[4:], part, problem, v)
+
+                runs = _halving(runs, go_on, at_floor)
             (u, cost, ok, steps, jtj, lam, why, resid), part, problem, v_start = runs[0]
             if screen and (not ok or solver != screener) and not cancelled():
                 # the best screened start goes on to convergence, with the named solver
@@ -1337,10 +1357,15 @@ def fit(
                         jobs += [(parent, layer, warm) for layer in order
                                  if layer not in parent.layers and (layer != "emission" or emitting)]
                     rnd = _Round(len(jobs))
+                    # each candidate's urgency is announced before any starts: a later one's first trace then
+                    # waits for an earlier one's, whichever thread asks first (see _aot.announce)
+                    tokens = [_aot.announce(1 + j) for j in range(len(jobs))]
                     futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
                                            _layer_starts(job[1]) if multistart else [{}], round_over=rnd.seat(j),
-                                           parent=job[0])
+                                           parent=job[0], announced=tokens[j])
                                for j, job in enumerate(jobs)]
+                    for fut, token in zip(futures, tokens):  # a candidate cancelled before it starts withdraws too
+                        fut.add_done_callback(lambda _, t=token: t.withdraw())
                     trials = _gather_round(futures, rnd)
                     trials = [c for c in trials if c is not None]  # None: skipped once the round was over
                     # a layer must also lower the cost by LAYER_MIN_GAIN: with noise, a warm-started layer's

@@ -1,6 +1,7 @@
 """The on-disk store of compiled functions (openpbr_fit._aot): hits skip tracing, keys separate what
 differs, damaged entries are rebuilt, and an executable loaded into a fresh process runs (LAPACK)."""
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -425,3 +426,59 @@ def test_builds_trace_one_at_a_time_the_most_urgent_first(store):
     # beside() carries the caller's urgency into its thread
     with _aot.urgency(7):
         assert _aot.beside(lambda: _aot._CANCEL.urgency).result(30) == 7
+
+
+def test_an_announced_urgency_holds_later_builds_until_its_thread_arrives(store):
+    import threading
+    import time
+
+    f = _aot.CachedJit(_held_trace)
+    x = np.ones(3, dtype=np.float32)
+    TRACE_LOG.clear()
+    TRACE_HOLD.clear()
+    outs = {}
+
+    def build(tag, level, token=None, after=None):
+        def job():
+            with _aot.urgency(level), (_aot.announced(token) if token else contextlib.nullcontext()):
+                outs[tag] = np.asarray(f(x, tag))
+                if after is not None:  # the block stays open after the call
+                    assert after.wait(30)
+        t = threading.Thread(target=job)
+        t.start()
+        return t
+
+    # two candidates submitted together: the later one asks first, but the earlier one traces first
+    early, late = _aot.announce(1), _aot.announce(2)
+    b = build("late", 2, late)
+    time.sleep(0.3)
+    assert TRACE_LOG == []
+    a = build("early", 1, early)
+    for t in (a, b):
+        t.join(30)
+    assert [(e[0], e[1]) for e in TRACE_LOG] == [("early", "begin"), ("early", "end"), ("late", "begin"),
+                                                   ("late", "end")]
+    # an announcement withdrawn before its thread starts (a cancelled future) releases the later builds
+    TRACE_LOG.clear()
+    dropped = _aot.announce(1)
+    c = build("after a dropped one", 2)
+    time.sleep(0.3)
+    assert TRACE_LOG == []
+    dropped.withdraw()
+    dropped.withdraw()  # (a second withdrawal does nothing)
+    c.join(30)
+    assert [e[0] for e in TRACE_LOG] == ["after a dropped one"] * 2
+    # a thread that runs an executable it did not have to build arrives, though its block goes on
+    TRACE_LOG.clear()
+    f(x, "built before")
+    TRACE_LOG.clear()
+    token, keep_open = _aot.announce(1), threading.Event()
+    d = build("built before", 1, token, after=keep_open)
+    e = build("after a loaded one", 2)
+    e.join(30)
+    assert [x_[0] for x_ in TRACE_LOG] == ["after a loaded one"] * 2 and d.is_alive()
+    keep_open.set()
+    d.join(30)
+    assert not _aot._TURNS._announced and not _aot._TURNS._waiting
+    for tag in ("early", "late", "after a dropped one", "built before", "after a loaded one"):
+        np.testing.assert_allclose(outs[tag], 2.0 * x)

@@ -293,6 +293,33 @@ def test_a_decided_round_does_not_wait_for_later_stragglers():
     assert futures[1].result() == "straggler (told the round is over)"
 
 
+def test_halving_stops_going_on_once_a_start_is_at_the_floor():
+    from openpbr_fit._fit import _halving
+
+    # screened starts (result, name), sorted by cost: result = (u, cost, converged)
+    runs = [((None, c, False), name) for c, name in ((5.0, "a"), (6.0, "b"), (7.0, "c"), (8.0, "d"), (9.0, "e"),
+                                                     (10.0, "f"), (11.0, "g"), (12.0, "h"))]
+    ends = {"a": 3.0, "b": 0.5}  # where each start's further steps end
+    went_on = []
+
+    def go_on(run):
+        went_on.append(run[1])
+        return ((None, ends[run[1]], False), run[1])
+
+    # without a floor (or when none reaches it) the best quarter, at least two, go on, then come back sorted
+    assert [r[1] for r in _halving(runs, go_on, None)] == ["b", "a"] and went_on == ["a", "b"]
+    went_on.clear()
+    assert [r[1] for r in _halving(runs, go_on, 1.0)] == ["b", "a"] and went_on == ["a", "b"]
+    # once one ends at the floor the others do not go on
+    went_on.clear()
+    ends["a"] = 0.9
+    assert [r[1] for r in _halving(runs, go_on, 1.0)] == ["a"] and went_on == ["a"]
+    # a converged start is kept as it is
+    went_on.clear()
+    done = [((None, 2.0, True), "x")] + runs[1:]
+    assert [r[1] for r in _halving(done, go_on, None)] == ["b", "x"] and went_on == ["b"]
+
+
 def test_a_decided_round_waits_for_earlier_candidates():
     import threading
     from concurrent.futures import ThreadPoolExecutor
