@@ -200,6 +200,15 @@ def urgency(level: int):
         _CANCEL.urgency = previous
 
 
+@contextlib.contextmanager
+def also_cancel_when(check: Callable[[], bool]):
+    """As :func:`cancel_when`, keeping this thread's present check (and ``before_build``) too."""
+    previous = getattr(_CANCEL, "check", None)
+    combined = check if previous is None else (lambda: previous() or check())
+    with cancel_when(combined, getattr(_CANCEL, "before_build", None)):
+        yield
+
+
 def announce(level: int) -> Announcement:
     """Announces a thread of this urgency ``level`` that is about to start (e.g. a round's candidate, from
     the thread that submits it): see :class:`_Turns`.  The thread runs inside ``announced(token)``; whoever

@@ -1201,16 +1201,24 @@ def fit(
         chosen_key: List[Optional[Tuple]] = []  # set once the search has chosen (None: it failed)
         prebuilder = ThreadPoolExecutor(max_workers=1)
 
+        no_refine = threading.Event()  # set once the search's result needs no refine
+
         def build_results_functions(part: Partition, s: Structure, v: Mapping[str, Any], u) -> None:
             with jax.enable_x64(dtype == "float64"):  # thread-local, as in run_candidate
-                # the small ones of the partition beside the prediction's build: dx/du, the values at u, and the
-                # refine's two compiled LM steps (on the host's normal equations over every sample)
-                def small():
-                    if coarse and solver == "lm":  # first: the refine follows the search at once
+                # beside the prediction's build: the refine's two compiled LM steps (on the host's normal
+                # equations over every sample), which the refine waits for if it comes, and which stop between
+                # build stages if it does not; and the small ones of the partition that the results need,
+                # dx/du and the values at u, which do not wait behind those (on thin_film no refine follows)
+                def refine_steps():
+                    with _aot.also_cancel_when(no_refine.is_set):
                         prepare_summed(u, rtol=tol_r, box=part.box(jdt), diag_floor=REFINE_DIAG_FLOOR)
+
+                def small():
                     _dx_du(part, u)
                     _unpacked(part, u)
 
+                if coarse and solver == "lm" and not no_refine.is_set():
+                    _aot.beside(refine_steps)
                 side = _aot.beside(small)
                 _prediction(chunks.problems(_NO_PARTITION, s)[0], _as_dtype_values(v, jdt))
                 side.result()
@@ -1435,6 +1443,8 @@ def fit(
                                          _as_dtype_values(values_of(key), jdt)) - obs) * weights_all
                 cost_all = 0.5 * float(np.sum(r_full ** 2))
             refined = not 2.0 * cost_all / m <= REFINE_BELOW ** 2
+        if not refined:
+            no_refine.set()  # the refine's steps are not built any further
         if refined:
             search_cost = best
             if solver == "lm":

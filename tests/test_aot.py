@@ -482,3 +482,22 @@ def test_an_announced_urgency_holds_later_builds_until_its_thread_arrives(store)
     assert not _aot._TURNS._announced and not _aot._TURNS._waiting
     for tag in ("early", "late", "after a dropped one", "built before", "after a loaded one"):
         np.testing.assert_allclose(outs[tag], 2.0 * x)
+
+
+def test_also_cancel_when_keeps_the_present_check(store):
+    f = _aot.CachedJit(_held_trace)
+    x = np.ones(3, dtype=np.float32)
+    outer, inner = [False], [False]
+    with _aot.cancel_when(lambda: outer[0]):
+        with _aot.also_cancel_when(lambda: inner[0]):
+            np.testing.assert_allclose(np.asarray(f(x, "both clear")), 2.0 * x)
+            for flags in ((True, False), (False, True)):
+                outer[0], inner[0] = flags
+                with pytest.raises(_aot.Cancelled):
+                    f(x, "either set")
+            outer[0] = inner[0] = False
+        inner[0] = True  # the inner check ends with its block
+        np.testing.assert_allclose(np.asarray(f(x, "outer only")), 2.0 * x)
+    with _aot.also_cancel_when(lambda: True):  # without a present check
+        with pytest.raises(_aot.Cancelled):
+            f(x, "alone")
