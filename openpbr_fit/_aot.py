@@ -229,6 +229,13 @@ def announced(token: Announcement):
         _CANCEL.announced = previous
 
 
+def check_cancelled() -> None:
+    """Raises :class:`Cancelled` where this thread's :func:`cancel_when` check says so: for a point inside a
+    function being traced (a trace takes up to seconds and holds the turn of :class:`_Turns`; once its
+    result is no longer wanted, the trace stops there and the next thread's turn begins)."""
+    _check_cancelled()
+
+
 def _check_cancelled() -> None:
     check = getattr(_CANCEL, "check", None)
     if check is not None and check():

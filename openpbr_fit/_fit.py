@@ -100,6 +100,15 @@ SIGNIFICANCE = 1e-3
 variance is floored at ``SIGNIFICANCE²`` (and at the dtype's rounding level), so differences between
 renderers or tabulated lobes of this size never buy a layer, and the layer search stops as soon as
 a structure fits this well."""
+LIKELY_SHARE = 0.05
+"""A layer round's first candidate (in queue order: the layer that the round's order expects) whose cost
+falls to this share of its parent's has the results' functions built beside its solve (``prebuild``), as one
+at the floor has: with noise no candidate reaches the floor, and the prediction's build (about 1 s cold)
+would otherwise begin only once the search has chosen.  (On the coated and fuzzy_fabric captures, clean and
+with 1 % noise, the layer that wins falls to 2.1-2.9 % (coat) and below 0.3 % (fuzz) of its parent's cost at
+its fourth start, the film on thin_film only in its successive halving; the layers that lose stay at 7.6 %
+or more of theirs, except a metal's coat on the reference carpaint capture, 0.7 %, queued later in its
+round.)"""
 BASE_RATIO = 10.0
 """The first layer round extends both bases unless one's cost is more than this factor above the other's."""
 LAYER_MIN_GAIN = 0.02
@@ -181,6 +190,7 @@ class _Problem(eqx.Module):
         return self.partition.unpack(u)
 
     def predict(self, values):
+        _aot.check_cancelled()  # (called while tracing: a build that is no longer wanted stops here)
         s = self.structure
         samples = _SampleView(self.wo, self.wi, self.illuminance, self.exposure)
         emission = (lambda wo: evaluate_emission(values, wo, s)) if s.emission else None
@@ -1099,7 +1109,12 @@ def fit(
                 # below the floor no other candidate of this round can beat this one by the margin; a solve
                 # only lowers its cost, so a start at the floor already decides the round (every cost of
                 # this candidate's solves comes through here)
-                if final or not math.isfinite(c) or 2.0 * c / m_data > variance_floor:
+                if final or not math.isfinite(c):
+                    return
+                if 2.0 * c / m_data > variance_floor:
+                    if (shapes and parent is not None and round_over is not None and round_over.index == 0
+                            and c <= LIKELY_SHARE * parent.cost):
+                        prebuild(key, s, *shapes[0])  # likely the chosen one, though not at the floor (yet)
                     return
                 if round_over is not None:
                     round_over.set()

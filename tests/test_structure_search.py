@@ -260,6 +260,48 @@ def test_noisy_metal_ends_the_search_at_the_noise(noisy_rough_copper):
     assert "white" in repr(r)
 
 
+@pytest.fixture(scope="module")
+def noisy_fuzzy(tmp_path_factory):
+    """data_synthetic/fuzzy_fabric rendered again from its truth with 1 % noise (the compiled functions are
+    those of the clean capture's search)."""
+    truth = opf.Material.load(DATA / "fuzzy_fabric" / "ground_truth.json")
+    return opf.write_capture(tmp_path_factory.mktemp("noisy") / "fuzzy", truth, DATA / "fuzzy_fabric", noise=0.01,
+                             seed=1)
+
+
+def test_the_likely_layer_has_its_prediction_built_before_its_search_ends(noisy_fuzzy, monkeypatch):
+    """With noise no candidate reaches the floor: the first-queued layer's results' functions are built once
+    its cost falls to LIKELY_SHARE of its parent's, while its later starts still run (not after them)."""
+    import threading
+    import time
+
+    from openpbr_fit import _fit
+
+    calls = []  # (time, "run" or "prediction", structure, step budget)
+    lock = threading.Lock()
+
+    def spy(kind, fn):
+        def wrapped(problem, *args):
+            with lock:
+                calls.append((time.perf_counter(), kind, problem.structure,
+                              int(args[1]) if kind == "run" else None))
+            return fn(problem, *args)
+        return wrapped
+
+    monkeypatch.setattr(_fit, "_run", spy("run", _fit._run))
+    monkeypatch.setattr(_fit, "_prediction", spy("prediction", _fit._prediction))
+    r = opf.fit(noisy_fuzzy)
+    assert r.candidate.label == "dielectric+fuzz"
+    first = next(c for c in r.candidates if c.label == "dielectric+anisotropic+fuzz")
+    parent = next(c for c in r.candidates if c.label == "dielectric+anisotropic")
+    assert first.cost > 0.5 * 3 * _fit.SEARCH_SAMPLES * _fit.SIGNIFICANCE ** 2  # never at the floor
+    chosen = calls[-1][2]  # the results' last prediction is the chosen structure's
+    built = min(t for t, kind, s, _ in calls if kind == "prediction" and s == chosen)
+    searched = [t for t, kind, s, budget in calls if kind == "run" and s == chosen and budget > 1]
+    assert built < searched[-1], "the prediction was first called after the search's last solve began"
+    assert first.cost <= _fit.LIKELY_SHARE * parent.cost
+
+
 def test_a_decided_round_does_not_wait_for_later_stragglers():
     """Once a candidate reaches the floor, candidates queued after it that still run are not waited for,
     while the ones queued before it are (the outcome does not depend on thread timing)."""
