@@ -184,6 +184,25 @@ def test_lut_against_fresh_integration():
     np.testing.assert_allclose(np.asarray(A.dielectric_transmission_albedo(mu, alpha, eta)), et, atol=4e-3)
 
 
+def test_metal_energy_loss_at_low_roughness_against_a_one_dimensional_integral():
+    """The F = 1 table's 1 - E at normal incidence, where it is small (the multiple-scattering lobe's scale), against
+    an independent integral: at normal incidence the distribution of visible normals is GGX's D(h) cos(theta_h), so
+    tan^2(theta_h) = alpha^2 u / (1 - u) for u uniform, wi = reflect(wo, h) has theta_i = 2 theta_h, and the loss is
+    E_u[1 - G1(wi)] (1 below the horizon).  Tolerances that are absolute (as above) cannot tell a table whose
+    1 - E is half the truth at roughness 0.2 (about 1e-3 off)."""
+    n = 2_000_000
+    u = (np.arange(n) + 0.5) / n
+    for r in (0.15, 0.2, 0.3, 0.5):
+        a = M.ALPHA_MIN + r * r
+        t2 = a * a * u / (1.0 - u)
+        cos_i = 2.0 / (1.0 + t2) - 1.0
+        above = cos_i > 0
+        tan2_i = np.where(above, (1.0 - cos_i ** 2) / np.where(above, cos_i, 1.0) ** 2, 0.0)
+        g1 = np.where(above, 2.0 / (1.0 + np.sqrt(1.0 + a * a * tan2_i)), 0.0)
+        loss = float(np.mean(1.0 - g1))
+        np.testing.assert_allclose(float(A.ggx_energy_complement(1.0, a)), loss, rtol=0.03, err_msg=f"r={r}")
+
+
 def test_lut_against_brute_force_lobe():
     """Table vs direct quadrature of ggx_reflection * Fresnel over wi."""
     wl, dw = _sphere_grid(600, 300)
