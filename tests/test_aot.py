@@ -501,3 +501,25 @@ def test_also_cancel_when_keeps_the_present_check(store):
     with _aot.also_cancel_when(lambda: True):  # without a present check
         with pytest.raises(_aot.Cancelled):
             f(x, "alone")
+
+
+UNWANTED = [False]
+
+
+def _cancels_inside(x):
+    UNWANTED[0] = True  # the build is no longer wanted once its trace has begun
+    _aot.check_cancelled()
+    return x + 1.0
+
+
+def test_a_trace_stops_at_check_cancelled_and_the_next_call_builds_again(store):
+    f = _aot.CachedJit(_cancels_inside)
+    x = np.ones(2, dtype=np.float32)
+    UNWANTED[0] = False
+    with _aot.cancel_when(lambda: UNWANTED[0]):
+        with pytest.raises(_aot.Cancelled):  # raised inside the trace, through jax, as itself
+            f(x)
+    assert not list(store.glob("*.exe")) if store.exists() else True  # nothing half-built was stored
+    assert not _aot._TURNS._waiting and _aot._TURNS._owner is None  # the turn was given back
+    np.testing.assert_allclose(np.asarray(f(x)), x + 1.0)  # outside the block the build completes
+    assert len(list(store.glob("*.exe"))) == 1
