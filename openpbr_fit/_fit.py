@@ -1383,12 +1383,19 @@ def fit(
                     # each candidate's urgency is announced before any starts: a later one's first trace then
                     # waits for an earlier one's, whichever thread asks first (see _aot.announce)
                     tokens = [_aot.announce(1 + j) for j in range(len(jobs))]
-                    futures = [pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))), job[2],
-                                           _layer_starts(job[1]) if multistart else [{}], round_over=rnd.seat(j),
-                                           parent=job[0], announced=tokens[j])
-                               for j, job in enumerate(jobs)]
-                    for fut, token in zip(futures, tokens):  # a candidate cancelled before it starts withdraws too
-                        fut.add_done_callback(lambda _, t=token: t.withdraw())
+                    futures = []
+                    try:
+                        for j, job in enumerate(jobs):
+                            fut = pool.submit(run_candidate, job[0].base, tuple(sorted(job[0].layers + (job[1],))),
+                                              job[2], _layer_starts(job[1]) if multistart else [{}],
+                                              round_over=rnd.seat(j), parent=job[0], announced=tokens[j])
+                            # (a candidate cancelled before it starts withdraws its announcement too)
+                            fut.add_done_callback(lambda _, t=tokens[j]: t.withdraw())
+                            futures.append(fut)
+                    except BaseException:  # none may stay announced: it would hold this process's later builds
+                        for token in tokens:
+                            token.withdraw()
+                        raise
                     trials = _gather_round(futures, rnd)
                     trials = [c for c in trials if c is not None]  # None: skipped once the round was over
                     # a layer must also lower the cost by LAYER_MIN_GAIN: with noise, a warm-started layer's
