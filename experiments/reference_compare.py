@@ -58,7 +58,9 @@ DESIGN_NOTES = [
     "**Metal multiple scattering** uses the same Kulla–Conty form on both sides, but our GGX albedo table is "
     "integrated by quadrature (converged to ~1e-4; `python -m openpbr_fit._lobes.tables ggx`): at roughness 0.2 "
     "Adobe's tabulated 1 - E at normal incidence is about half of the integral (its sampled table misses GGX's "
-    "rare grazing tail), which is most of the iso metal r0.2 and thin-film-metal p95. Below roughness 0.05 our "
+    "rare grazing tail; ours agrees there with a one-dimensional integral over the visible normals within the 3 % "
+    "that tests/test_lobes_specular.py allows at roughness 0.15-0.5), which is most of the iso metal r0.2 and "
+    "thin-film-metal p95. Below roughness 0.05 our "
     "compensation fades out smoothly (Adobe switches it off below 0.04): it carries < 5e-5 of the energy there, "
     "and its table ratio is unreliable at grazing angles.",
     "**Thin film over a dielectric** lowers the diffuse base by the ratio of the film's to the plain "
