@@ -146,10 +146,7 @@ class _Turns:
                 self._arrivals += 1
                 ticket = (getattr(_CANCEL, "urgency", 0), self._arrivals)
                 self._waiting.append(ticket)
-                token = getattr(_CANCEL, "announced", None)
-                if token is not None:  # this thread has arrived: it is in the queue now
-                    _CANCEL.announced = None
-                    token.withdraw()  # (the condition's lock is reentrant)
+                self.arrive()  # this thread is in the queue now (the condition's lock is reentrant)
                 try:
                     while self._blocked(ticket):
                         self._cond.wait(poll)
@@ -673,4 +670,4 @@ def cached_jit(fn: Optional[Callable] = None, *, light: bool = False):
 
 __all__ = ["beside", "cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit",
            "device_array", "is_building", "enable", "disable", "folder", "fingerprint", "spans",
-           "urgency"]
+           "urgency", "announce", "announced", "Announcement", "also_cancel_when", "check_cancelled"]

@@ -407,7 +407,12 @@ def _halving(runs: Sequence[Tuple], go_on: Callable[[Tuple], Tuple], at_floor: O
         if at_floor is not None and any(k[0][1] <= at_floor for k in kept):
             break
         kept.append(run if run[0][2] else go_on(run))
-    return sorted(kept, key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
+    return sorted(kept, key=_run_cost)
+
+
+def _run_cost(run: Tuple) -> float:
+    """The sort key of a start's ``(solve result, ...)``: its cost, a non-finite one last."""
+    return run[0][1] if math.isfinite(run[0][1]) else math.inf
 
 
 def _prepare_solve(problem: _Problem, u0, solver: str, max_steps: int, rtol: float, atol: float, dtype) -> None:
@@ -1144,7 +1149,7 @@ def fit(
                 runs.append((run, part, problem, v))
             # successive halving: the best quarter (at least two) of the screened starts run 2 x SCREEN_STEPS
             # more steps, then the best of those goes on to convergence
-            runs.sort(key=lambda r_: r_[0][1] if math.isfinite(r_[0][1]) else math.inf)
+            runs.sort(key=_run_cost)
             if screen and len(runs) > 2 and not cancelled():
                 def go_on(entry):
                     run, part, problem, v = entry

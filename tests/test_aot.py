@@ -519,7 +519,7 @@ def test_a_trace_stops_at_check_cancelled_and_the_next_call_builds_again(store):
     with _aot.cancel_when(lambda: UNWANTED[0]):
         with pytest.raises(_aot.Cancelled):  # raised inside the trace, through jax, as itself
             f(x)
-    assert not list(store.glob("*.exe")) if store.exists() else True  # nothing half-built was stored
+    assert not store.exists() or not list(store.glob("*.exe"))  # nothing half-built was stored
     assert not _aot._TURNS._waiting and _aot._TURNS._owner is None  # the turn was given back
     np.testing.assert_allclose(np.asarray(f(x)), x + 1.0)  # outside the block the build completes
     assert len(list(store.glob("*.exe"))) == 1
