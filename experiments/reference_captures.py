@@ -12,7 +12,9 @@ Two measures of an image error, over the used pixels of all images:
   1 % of the image mean, see ``openpbr_fit._fit``): every pixel counts alike, which is what the fit
   minimises.
 A renderer difference confined to dim pixels shows in the second only, and a fit that trades the
-highlight for the dim pixels shows in the first.
+highlight for the dim pixels shows in the first.  "misfit reported": whether the fit's warnings say that
+its residual is not noise (above the significance floor and correlated between neighbouring pixels; the
+residual's neighbour correlation in brackets).
 
 Writes experiments/results/reference_captures.md and the README sections `reference-render` and
 `reference-fit`.
@@ -77,8 +79,8 @@ def render_table(folders):
 
 def fit_table(folders):
     rows = ["Fitted one after the other in one process, with a compilation cache that starts empty.", "",
-            "| capture | structure | image rel. RMSE | per-pixel rel. RMSE | wall (compile) | "
-            "parameter: fitted / truth |", "|---|---|---|---|---|---|"]
+            "| capture | structure | image rel. RMSE | per-pixel rel. RMSE | misfit reported | wall (compile) | "
+            "parameter: fitted / truth |", "|---|---|---|---|---|---|---|"]
     for folder in folders:
         truth = opf.Material.load(folder / "ground_truth.json").parameters
         t0 = time.perf_counter()
@@ -89,8 +91,9 @@ def fit_table(folders):
             if name in r.free or truth[name] != r.parameters[name]:
                 diffs.append(f"{name} {_fmt(r.parameters[name])} / {_fmt(truth[name])}")
         rel = image_rmse(r.predicted, np.asarray(r.samples.observed, dtype=float))
+        misfit = "yes" if any("misfit that is not noise" in w for w in r.warnings) else "no"
         rows.append(f"| {folder.name} | {r.candidate.label} | {100 * rel:.3f} % | "
-                    f"{100 * r.metrics['relative_rmse']:.3f} % | "
+                    f"{100 * r.metrics['relative_rmse']:.3f} % | {misfit} ({r.whiteness.correlation:.2f}) | "
                     f"{wall:.0f} s ({r.compile_time:.0f} s) | {'; '.join(diffs)} |")
         print(rows[-1], flush=True)
     return "\n".join(rows)

@@ -500,6 +500,39 @@ def _rounding(residual: np.ndarray, bound: np.ndarray) -> Tuple[float, float]:
     return float(np.mean(r <= bound)), (beyond / total if total > 0 else 0.0)
 
 
+def _misfit_warning(residual: np.ndarray, observed: np.ndarray, whiteness: Optional[Whiteness],
+                    relative_rmse: float, within_rounding: Optional[float]) -> Optional[str]:
+    """The warning for a final residual shown not to be noise, or None.
+
+    Shown: above the significance floor (``SIGNIFICANCE``), not reproducing an integer image to within its
+    rounding (``ROUNDING_SHARE``), and contradicting the noise test (:attr:`Whiteness.plausible` false:
+    neighbours correlated beyond ``WHITE_CORRELATION`` by ``WHITE_Z`` standard errors, or the largest
+    residuals isolated).  Data without neighbours (tables, MERL) cannot show it.  Where most of the squared
+    residual lies in the values below the weights' floor (1 % of their channel's mean, see :func:`_weights`),
+    at least twice their share of the values, the warning says so: there a small absolute difference weighs as
+    much as a highlight's relative one."""
+    if whiteness is None or whiteness.pairs < WHITE_MIN_PAIRS or whiteness.plausible:
+        return None
+    if not relative_rmse > SIGNIFICANCE or (within_rounding is not None and within_rounding >= ROUNDING_SHARE):
+        return None
+    how = ("its largest residuals are in isolated pixels" if whiteness.isolation > WHITE_ISOLATION else
+           f"neighbouring pixels' residuals correlate {whiteness.correlation:.3f} ± {whiteness.error:.3f}, "
+           "noise gives about 0")
+    text = (f"the fit leaves a misfit that is not noise (relative RMSE {relative_rmse:.3g}; {how}): these "
+            "parameters do not reproduce the images to within their noise (an effect outside the fitted "
+            "structure or outside OpenPBR, another renderer's approximations, or an error in the capture's "
+            "lights, geometry or colour space), and the standard errors, which treat the residual as noise, "
+            "understate the uncertainty")
+    r2 = np.square(np.asarray(residual, dtype=float))
+    obs = np.abs(np.asarray(observed, dtype=float))
+    dim = obs < 0.01 * np.mean(obs, axis=0)
+    share, fraction = (float(np.sum(r2[dim]) / np.sum(r2)) if np.sum(r2) > 0 else 0.0), float(np.mean(dim))
+    if share > 0.5 and share >= 2.0 * fraction:
+        text += (f"; {100 * share:.0f} % of the squared residual is in the {100 * fraction:.0f} % of values "
+                 "darker than 1 % of their channel's mean")
+    return text
+
+
 SEARCH_PAIRS = 1000
 """The search's subset holds at least this many neighbour pairs for the noise test's screen (where the data
 have them)."""
@@ -1676,6 +1709,9 @@ def fit(
     r_final = (pred - obs) * weights_all
     whiteness = _whiteness(r_final, pairs_all)
     within_rounding = _rounding(r_final, rounding_all)[0] if rounding_all is not None else None
+    misfit = _misfit_warning(r_final, obs, whiteness, metrics["relative_rmse"], within_rounding)
+    if misfit:
+        warnings_out.append(misfit)
     wall = time.perf_counter() - t_start
     result = FitResult(
         material=material, structure=structure_of(values), candidate=best, candidates=candidates,

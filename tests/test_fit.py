@@ -88,6 +88,40 @@ def test_result_reports_what_the_contract_asks(plastic_fit, tmp_path):
     assert "specular_roughness" in text and "relative RMSE" in text
 
 
+def test_a_misfit_that_is_not_noise_is_reported(plastic, plastic_fit):
+    """A red plastic fitted as a metal: the smooth misfit is warned of, as is what it means for the
+    standard errors; the exact fit of the right structure warns of nothing."""
+    assert not plastic_fit.warnings, plastic_fit.warnings
+    r = opf.fit(plastic, structure="metal", multistart=False)
+    assert r.metrics["relative_rmse"] > 0.01 and not r.whiteness.plausible
+    misfit = [w for w in r.warnings if "misfit that is not noise" in w]
+    assert len(misfit) == 1 and "understate the uncertainty" in misfit[0], r.warnings
+    assert f"{r.whiteness.correlation:.3f}" in misfit[0]
+    assert "darker than 1 %" not in misfit[0]  # the misfit is in the lit values, not in the dim ones
+    assert misfit[0] in r.fit_section()["warnings"]
+
+
+def test_misfit_warning_conditions():
+    from openpbr_fit._fit import SIGNIFICANCE, Whiteness, _misfit_warning
+
+    rng = np.random.default_rng(3)
+    obs = np.concatenate([np.full((900, 3), 1.0), np.full((100, 3), 1e-4)])  # 10 % of the values dim
+    smooth, noise = Whiteness(0.9, 0.001, 1.2, 5000), Whiteness(0.001, 0.002, 4.0, 5000)
+    r = rng.normal(0.0, 0.05, obs.shape)
+    assert _misfit_warning(r, obs, noise, 0.05, None) is None  # noise
+    assert _misfit_warning(r, obs, smooth, 0.5 * SIGNIFICANCE, None) is None  # below the significance floor
+    assert _misfit_warning(r, obs, smooth, 0.05, 0.995) is None  # an integer image within its rounding
+    assert _misfit_warning(r, obs, None, 0.05, None) is None  # samples without neighbours cannot show it
+    assert _misfit_warning(r, obs, Whiteness(0.9, 0.001, 1.2, 50), 0.05, None) is None  # too few pairs
+    text = _misfit_warning(r, obs, smooth, 0.05, None)
+    assert text and "0.900 ± 0.001" in text and "darker than" not in text
+    assert "isolated pixels" in _misfit_warning(r, obs, Whiteness(0.0, 0.001, 40.0, 5000), 0.05, None)
+    # most of the misfit in the dim 10 % of the values: said, with its shares
+    r_dim = np.where(obs < 0.01, 1.0, 0.1)  # squares: 100 x 1 against 900 x 0.01
+    text = _misfit_warning(r_dim, obs, smooth, 0.05, None)
+    assert "92 % of the squared residual is in the 10 % of values darker than 1 %" in text, text
+
+
 def test_glossy_truth_escapes_the_broad_lobe_minimum(tmp_path_factory, scene, plastic_fit):
     cap = _capture(tmp_path_factory, scene, GLOSSY, "glossy")
     start = {"specular_roughness": 0.3}  # the default start; multi-start must find 0.05

@@ -42,6 +42,8 @@ def test_search_picks_the_true_structure(name):
     labels = [c.label for c in r.candidates]
     assert r.candidate.label == true_structure(truth), labels
     assert r.metrics["relative_rmse"] <= NOISY.get(name, 2e-4)
+    # what is left is noise, rounding or below the significance floor: no misfit is reported
+    assert not any("misfit" in w for w in r.warnings), r.warnings
     if name in NOISY:
         # the dielectric base fits to the noise (noisy) or to the 8-bit rounding (srgb_png): no layer is tried
         assert sorted(labels) == ["dielectric+anisotropic", "metal+anisotropic"], labels
@@ -258,6 +260,7 @@ def test_noisy_metal_ends_the_search_at_the_noise(noisy_rough_copper):
     assert r.whiteness.white and r.whiteness.pairs == metal.whiteness.pairs > 10 * SEARCH_PAIRS
     assert all("residual_whiteness" in c for c in sec["candidates"])
     assert "white" in repr(r)
+    assert not any("misfit" in w for w in r.warnings), r.warnings  # noise is not a misfit
 
 
 @pytest.fixture(scope="module")
