@@ -16,6 +16,9 @@ highlight for the dim pixels shows in the first.  "misfit reported": whether the
 its residual is not noise (above the significance floor and correlated between neighbouring pixels; the
 residual's neighbour correlation in brackets).
 
+3. Fit each capture whose default fit misses 2 % again with larger residual weight floors
+   (``weight_floor``, FLOORS), which weigh the dim values less.
+
 Writes experiments/results/reference_captures.md and the README sections `reference-render` and
 `reference-fit`.
 """
@@ -77,10 +80,14 @@ def render_table(folders):
     return "\n".join(rows)
 
 
+FLOORS = (0.03, 0.05, 0.1)
+
+
 def fit_table(folders):
     rows = ["Fitted one after the other in one process, with a compilation cache that starts empty.", "",
             "| capture | structure | image rel. RMSE | per-pixel rel. RMSE | misfit reported | wall (compile) | "
             "parameter: fitted / truth |", "|---|---|---|---|---|---|---|"]
+    missed = []
     for folder in folders:
         truth = opf.Material.load(folder / "ground_truth.json").parameters
         t0 = time.perf_counter()
@@ -96,6 +103,23 @@ def fit_table(folders):
                     f"{100 * r.metrics['relative_rmse']:.3f} % | {misfit} ({r.whiteness.correlation:.2f}) | "
                     f"{wall:.0f} s ({r.compile_time:.0f} s) | {'; '.join(diffs)} |")
         print(rows[-1], flush=True)
+        if rel > 0.02:
+            missed.append(folder)
+    for folder in missed:
+        rows += ["", f"{folder.name} again with larger weight floors (`--weight-floor`; the default is 0.01):", "",
+                 "| weight floor | structure | image rel. RMSE | per-pixel rel. RMSE | wall | "
+                 "parameter: fitted / truth |", "|---|---|---|---|---|---|"]
+        truth = opf.Material.load(folder / "ground_truth.json").parameters
+        for floor in FLOORS:
+            t0 = time.perf_counter()
+            r = opf.fit(folder, weight_floor=floor)
+            wall = time.perf_counter() - t0
+            rel = image_rmse(r.predicted, np.asarray(r.samples.observed, dtype=float))
+            diffs = [f"{n} {_fmt(r.parameters[n])} / {_fmt(truth[n])}" for n in SHOWN
+                     if n in r.free or truth[n] != r.parameters[n]]
+            rows.append(f"| {floor:g} | {r.candidate.label} | {100 * rel:.3f} % | "
+                        f"{100 * r.metrics['relative_rmse']:.3f} % | {wall:.0f} s | {'; '.join(diffs)} |")
+            print(rows[-1], flush=True)
     return "\n".join(rows)
 
 

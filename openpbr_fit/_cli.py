@@ -91,6 +91,8 @@ def _cmd_fit(args) -> int:
         raise ValueError(f"-o {args.output}: the fitted material is written as .json (use --mtlx for MaterialX)")
     if args.mtlx and Path(args.mtlx).suffix.lower() != ".mtlx":
         raise ValueError(f"--mtlx {args.mtlx}: expected a .mtlx file name")
+    if not (args.weight_floor > 0.0 and args.weight_floor != float("inf")):  # (NaN fails the first test)
+        raise ValueError(f"--weight-floor {args.weight_floor}: expected a finite number > 0 (default 0.01)")
     if not args.no_cache:
         enable_compilation_cache()
     t0 = time.perf_counter()
@@ -102,7 +104,7 @@ def _cmd_fit(args) -> int:
     result = fit(
         args.folder, solver=args.solver, init=args.init, freeze=_parse_freeze(args.freeze), free=args.free or (),
         structure=args.structure, dtype=args.dtype, max_steps=args.max_steps, multistart=not args.no_multistart,
-        max_samples=args.max_samples, progress=progress,
+        max_samples=args.max_samples, weight_floor=args.weight_floor, progress=progress,
     )
     result.material.save(args.output, overwrite=args.force)
     if args.mtlx:
@@ -150,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace OUTPUT if it exists")
     p.set_defaults(func=_cmd_convert)
 
-    from ._fit import LAYERS
+    from ._fit import LAYERS, WEIGHT_FLOOR
     from ._parameters import NUMERIC_PARAMETERS
     from ._solvers import SOLVERS
 
@@ -171,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     p.add_argument("--max-steps", type=int, default=100, help="solver steps per start (default 100)")
     p.add_argument("--max-samples", type=int, help="use at most this many samples (random subset)")
+    p.add_argument("--weight-floor", type=float, default=WEIGHT_FLOOR, metavar="SHARE",
+                   help="share of each channel's mean added to every value in its residual's weight; larger "
+                        f"weighs the dim values less (default {WEIGHT_FLOOR:g})")
     p.add_argument("--no-multistart", action="store_true", help="a single start instead of a roughness search")
     p.add_argument("--no-cache", action="store_true", help="do not use JAX's persistent compilation cache")
     p.add_argument("--quiet", action="store_true", help="no progress lines")

@@ -8,10 +8,12 @@ least-squares solver (default: :class:`~openpbr_fit._solvers.NormalLevenbergMarq
 
 Residuals are *relative with a floor*::
 
-    r = (predicted - observed) / (|observed| + floor_c),   floor_c = 0.01 * mean_s |observed_c| + 1e-6
+    r = (predicted - observed) / (|observed| + floor_c),   floor_c = w * mean_s |observed_c| + 1e-6
 
 per sample and RGB channel, so that a highlight 1000x brighter than the diffuse floor weighs no
-more than it, while near-black pixels cannot dominate either.
+more than it, while near-black pixels cannot dominate either.  ``w`` is ``weight_floor`` (default
+``WEIGHT_FLOOR``, 1 %); a larger one weighs the dim values less, which helps where they are the least
+trustworthy (stray light, a black level, another renderer's approximations in the tails of a highlight).
 
 Structure choice: the two bases (dielectric, metal; each with anisotropy, and with emission when
 unlit pixels glow) are fitted first, then layers are added greedily, one at a time, each
@@ -94,6 +96,9 @@ FIXED_BY_DEFAULT = {
 UNOBSERVABLE_PREFIXES = ("transmission_", "subsurface_")
 """Reflection-only data say nothing about the interior: these are never fitted unless asked."""
 
+WEIGHT_FLOOR = 0.01
+"""Default share of each channel's mean added to every value's magnitude in its residual's weight (see
+the module docstring).  The reported ``relative_rmse`` always uses 1 %, whatever the fit's floor."""
 BIC_MARGIN = 10.0
 SIGNIFICANCE = 1e-3
 """Relative RMSE below which a better fit is not evidence for more structure: the BIC's residual
@@ -501,14 +506,16 @@ def _rounding(residual: np.ndarray, bound: np.ndarray) -> Tuple[float, float]:
 
 
 def _misfit_warning(residual: np.ndarray, observed: np.ndarray, whiteness: Optional[Whiteness],
-                    relative_rmse: float, within_rounding: Optional[float]) -> Optional[str]:
+                    relative_rmse: float, within_rounding: Optional[float],
+                    floor: float = WEIGHT_FLOOR) -> Optional[str]:
     """The warning for a final residual shown not to be noise, or None.
 
     Shown: above the significance floor (``SIGNIFICANCE``), not reproducing an integer image to within its
     rounding (``ROUNDING_SHARE``), and contradicting the noise test (:attr:`Whiteness.plausible` false:
     neighbours correlated beyond ``WHITE_CORRELATION`` by ``WHITE_Z`` standard errors, or the largest
     residuals isolated).  Data without neighbours (tables, MERL) cannot show it.  Where most of the squared
-    residual lies in the values below the weights' floor (1 % of their channel's mean, see :func:`_weights`),
+    residual lies in the values below the weights' floor (``floor`` times their channel's mean, see
+    :func:`_weights`),
     at least twice their share of the values, the warning says so: there a small absolute difference weighs as
     much as a highlight's relative one."""
     if whiteness is None or whiteness.pairs < WHITE_MIN_PAIRS or whiteness.plausible:
@@ -525,11 +532,11 @@ def _misfit_warning(residual: np.ndarray, observed: np.ndarray, whiteness: Optio
             "understate the uncertainty")
     r2 = np.square(np.asarray(residual, dtype=float))
     obs = np.abs(np.asarray(observed, dtype=float))
-    dim = obs < 0.01 * np.mean(obs, axis=0)
+    dim = obs < floor * np.mean(obs, axis=0)
     share, fraction = (float(np.sum(r2[dim]) / np.sum(r2)) if np.sum(r2) > 0 else 0.0), float(np.mean(dim))
     if share > 0.5 and share >= 2.0 * fraction:
         text += (f"; {100 * share:.0f} % of the squared residual is in the {100 * fraction:.0f} % of values "
-                 "darker than 1 % of their channel's mean")
+                 f"darker than {100 * floor:g} % of their channel's mean")
     return text
 
 
@@ -764,6 +771,8 @@ class FitResult:
     within_rounding: Optional[float] = None
     """The share of every observed value that the fit reproduces to within its code value's rounding
     (``Samples.quantum``; None for float data)."""
+    weight_floor: float = WEIGHT_FLOOR
+    """The residuals' weight floor the fit used (see the module docstring)."""
 
     @property
     def parameters(self) -> Dict[str, Any]:
@@ -809,7 +818,7 @@ class FitResult:
                          f"squared residuals <= {WHITE_ISOLATION} times their neighbours') or reproduces >= "
                          f"{ROUNDING_SHARE:.0%} of an integer image's values to within their rounding with <= "
                          f"{WHITE_CORRELATION} of its squares beyond it",
-            "residual": "relative: (pred - obs) / (|obs| + 0.01 mean|obs_c| + 1e-6)",
+            "residual": f"relative: (pred - obs) / (|obs| + {self.weight_floor:g} mean|obs_c| + 1e-6)",
             **({"residual_whiteness": self.whiteness.as_dict()} if self.whiteness is not None else {}),
             **({"within_rounding": round(self.within_rounding, 5)} if self.within_rounding is not None else {}),
             "warnings": list(self.warnings),
@@ -848,8 +857,8 @@ class FitResult:
 
 # ------------------------------------------------------------------------------------------ helpers
 
-def _weights(observed: np.ndarray) -> np.ndarray:
-    floor = 0.01 * np.mean(np.abs(observed), axis=0) + 1e-6
+def _weights(observed: np.ndarray, share: float = WEIGHT_FLOOR) -> np.ndarray:
+    floor = share * np.mean(np.abs(observed), axis=0) + 1e-6
     return 1.0 / (np.abs(observed) + floor)
 
 
@@ -965,6 +974,7 @@ def fit(
     atol: Optional[float] = None,
     multistart: bool = True,
     max_samples: Optional[int] = None,
+    weight_floor: float = WEIGHT_FLOOR,
     progress: Optional[Callable[[str], None]] = None,
 ) -> FitResult:
     """Fit an OpenPBR material to ``data`` (a capture folder, MERL/table file, or :class:`Samples`).
@@ -975,12 +985,22 @@ def fit(
     * ``structure``: ``"auto"`` (search, see the module docstring), or a string like
       ``"metal+coat"`` / ``"dielectric+fuzz+emission"`` to fit exactly that structure.
     * ``dtype``: ``float32`` (fast) or ``float64``.
+    * ``weight_floor``: the share of each channel's mean added to every value's magnitude in its
+      residual's weight (default 0.01; see the module docstring): larger weighs the dim values less.
     """
     t_start = time.perf_counter()
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; allowed: {', '.join(SOLVERS)}")
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    try:
+        floor_ok = math.isfinite(float(weight_floor)) and float(weight_floor) > 0.0
+    except (TypeError, ValueError):
+        floor_ok = False
+    if not floor_ok:
+        raise ValueError(f"weight_floor {weight_floor!r}: expected a finite number > 0 (the share of each "
+                         f"channel's mean in every residual's weight; default {WEIGHT_FLOOR:g})")
+    weight_floor = float(weight_floor)
     say = progress or (lambda msg: None)
     samples = data if isinstance(data, Samples) else load_samples(data)
     if max_samples is not None:
@@ -1006,7 +1026,7 @@ def fit(
     with jax.enable_x64(dtype == "float64"):
         jdt = jnp.float64 if dtype == "float64" else jnp.float32
         obs = np.asarray(samples.observed, dtype=float)
-        weights_all = _weights(obs)
+        weights_all = _weights(obs, weight_floor)
 
         def host(a):  # converted with numpy: an eager jnp conversion compiles an XLA call per process
             return device_array(a, jdt)
@@ -1709,7 +1729,7 @@ def fit(
     r_final = (pred - obs) * weights_all
     whiteness = _whiteness(r_final, pairs_all)
     within_rounding = _rounding(r_final, rounding_all)[0] if rounding_all is not None else None
-    misfit = _misfit_warning(r_final, obs, whiteness, metrics["relative_rmse"], within_rounding)
+    misfit = _misfit_warning(r_final, obs, whiteness, metrics["relative_rmse"], within_rounding, weight_floor)
     if misfit:
         warnings_out.append(misfit)
     wall = time.perf_counter() - t_start
@@ -1720,7 +1740,7 @@ def fit(
         samples_used=len(samples), samples_dropped=samples.dropped.as_dict(), solver=solver,
         iterations=best.iterations, converged=best.converged, wall_time=wall, compile_time=_compile_time(compile_spans, t_start),
         history=history, warnings=warnings_out, predicted=pred, samples=samples,
-        whiteness=whiteness, within_rounding=within_rounding,
+        whiteness=whiteness, within_rounding=within_rounding, weight_floor=weight_floor,
     )
     material.fit = result.fit_section()
     return result

@@ -88,11 +88,17 @@ def test_result_reports_what_the_contract_asks(plastic_fit, tmp_path):
     assert "specular_roughness" in text and "relative RMSE" in text
 
 
-def test_a_misfit_that_is_not_noise_is_reported(plastic, plastic_fit):
-    """A red plastic fitted as a metal: the smooth misfit is warned of, as is what it means for the
-    standard errors; the exact fit of the right structure warns of nothing."""
+@pytest.fixture(scope="module")
+def plastic_as_metal(plastic):
+    """A red plastic fitted as a metal (which it cannot be)."""
+    return opf.fit(plastic, structure="metal", multistart=False)
+
+
+def test_a_misfit_that_is_not_noise_is_reported(plastic_fit, plastic_as_metal):
+    """The smooth misfit is warned of, as is what it means for the standard errors; the exact fit of the
+    right structure warns of nothing."""
     assert not plastic_fit.warnings, plastic_fit.warnings
-    r = opf.fit(plastic, structure="metal", multistart=False)
+    r = plastic_as_metal
     assert r.metrics["relative_rmse"] > 0.01 and not r.whiteness.plausible
     misfit = [w for w in r.warnings if "misfit that is not noise" in w]
     assert len(misfit) == 1 and "understate the uncertainty" in misfit[0], r.warnings
@@ -120,6 +126,27 @@ def test_misfit_warning_conditions():
     r_dim = np.where(obs < 0.01, 1.0, 0.1)  # squares: 100 x 1 against 900 x 0.01
     text = _misfit_warning(r_dim, obs, smooth, 0.05, None)
     assert "92 % of the squared residual is in the 10 % of values darker than 1 %" in text, text
+
+
+def test_the_weight_floor_is_an_option(plastic, plastic_fit, plastic_as_metal, tmp_path, capsys):
+    from openpbr_fit._fit import _weights
+
+    obs = np.array([[0.0, 1.0, 2.0], [2.0, 3.0, 0.0]])
+    np.testing.assert_allclose(_weights(obs, 0.1), 1.0 / (obs + 0.1 * obs.mean(axis=0) + 1e-6))
+    # an exact fit stays exact, and the result names its floor
+    r = opf.fit(plastic, structure="dielectric", multistart=False, weight_floor=0.1)
+    assert r.metrics["relative_rmse"] <= 1e-4
+    _check_recovered(r, PLASTIC)
+    assert "+ 0.1 mean" in r.fit_section()["residual"] and "+ 0.01 mean" in plastic_fit.fit_section()["residual"]
+    # a misfit weighs less where the dim values weigh less: the fit minimised the new weights' cost
+    m = opf.fit(plastic, structure="metal", multistart=False, weight_floor=0.1)
+    assert m.candidate.cost < 0.9 * plastic_as_metal.candidate.cost
+    for bad in (0.0, -1.0, float("nan"), float("inf"), "x"):
+        with pytest.raises(ValueError, match="weight_floor"):
+            opf.fit(plastic, weight_floor=bad)
+    out = tmp_path / "m.json"
+    assert main(["fit", str(plastic), "-o", str(out), "--weight-floor", "0", "--no-cache"]) == 2
+    assert "--weight-floor" in capsys.readouterr().err and not out.exists()
 
 
 def test_glossy_truth_escapes_the_broad_lobe_minimum(tmp_path_factory, scene, plastic_fit):
