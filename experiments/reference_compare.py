@@ -140,7 +140,25 @@ TARGETS = {"iso_": (0.01, 0.05), "ex_ opaque": (0.03, 0.10), "rand_pub_": (0.03,
            "ex_ translucent/subsurface": (None, None)}
 
 
-def format_report(per_group, per_group_em, per_mat, elapsed, n_struct, worst=12):
+def masking_ablation(path):
+    """Per group (median, p95) with the lobes' height-correlated Smith G2 instead of the separable default
+    (``microfacet.ggx_reflection(..., height_correlated=True)``; the albedo tables, integrated with the
+    separable form, unchanged)."""
+    from openpbr_fit._lobes import microfacet
+
+    saved = microfacet.ggx_reflection.__defaults__
+    _JITS.clear()
+    microfacet.ggx_reflection.__defaults__ = (True,)
+    try:
+        per_group = compare(path)[0]
+    finally:
+        microfacet.ggx_reflection.__defaults__ = saved
+        _JITS.clear()
+    return {g: (float(np.median(np.concatenate(e))), float(np.percentile(np.concatenate(e), 95)))
+            for g, e in per_group.items()}
+
+
+def format_report(per_group, per_group_em, per_mat, elapsed, n_struct, worst=12, masking=None):
     lines = ["| group | materials | values | median rel. err | p95 rel. err | target (median / p95) | emission median |",
              "|---|---|---|---|---|---|---|"]
     for g in ("iso_", "ex_ opaque", "rand_pub_", "ex_ translucent/subsurface"):
@@ -155,6 +173,14 @@ def format_report(per_group, per_group_em, per_mat, elapsed, n_struct, worst=12)
     lines.append("")
     lines.append(f"Relative error |ours - ref| / max(ref, 1e-3) over RGB; pairs with a reference value above 1e3 "
                  f"left out; float64, {n_struct} distinct structures, {elapsed:.0f} s.")
+    if masking:
+        lines.append("")
+        lines.append("Masking: the microfacet lobes use the separable Smith G2 = G1(wo) G1(wi), as the reference "
+                     "does. With the height-correlated G2 = 1 / (1 + Λ(wo) + Λ(wi)) instead (Heitz 2014; "
+                     "`ggx_reflection(..., height_correlated=True)`, the albedo tables unchanged) the same "
+                     "comparison gives median / p95 " + "; ".join(
+                         f"{g} {100 * masking[g][0]:.2f} % / {100 * masking[g][1]:.2f} %"
+                         for g in ("iso_", "ex_ opaque", "rand_pub_") if g in masking) + ".")
     lines.append("")
     lines.append(f"Worst {worst} materials by median error:")
     lines.append("")
@@ -177,7 +203,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     path = Path(args.npz) if args.npz else (SHARED if SHARED.exists() else LOCAL)
     res = compare(path, args.worst)
-    text = format_report(*res, worst=args.worst)
+    text = format_report(*res, worst=args.worst, masking=masking_ablation(path))
     print(text)
     out = ROOT / "experiments" / "results" / "reference_compare.md"
     out.parent.mkdir(parents=True, exist_ok=True)

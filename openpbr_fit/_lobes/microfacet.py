@@ -1,4 +1,4 @@
-"""Anisotropic GGX (Trowbridge-Reitz) microfacet lobes with height-correlated Smith masking.
+"""Anisotropic GGX (Trowbridge-Reitz) microfacet lobes with Smith masking (separable or height-correlated).
 
 OpenPBR 1.1 spec, section "Microfacet model": alpha = r^2 with the anisotropy mapping
 
