@@ -514,10 +514,9 @@ def _misfit_warning(residual: np.ndarray, observed: np.ndarray, whiteness: Optio
     rounding (``ROUNDING_SHARE``), and contradicting the noise test (:attr:`Whiteness.plausible` false:
     neighbours correlated beyond ``WHITE_CORRELATION`` by ``WHITE_Z`` standard errors, or the largest
     residuals isolated).  Data without neighbours (tables, MERL) cannot show it.  Where most of the squared
-    residual lies in the values below the weights' floor (``floor`` times their channel's mean, see
-    :func:`_weights`),
-    at least twice their share of the values, the warning says so: there a small absolute difference weighs as
-    much as a highlight's relative one."""
+    residual, and at least twice their share of the values, lies in the values below the weights' floor
+    (``floor`` times their channel's mean, see :func:`_weights`), the warning says so: there a small absolute
+    difference weighs as much as a highlight's relative one."""
     if whiteness is None or whiteness.pairs < WHITE_MIN_PAIRS or whiteness.plausible:
         return None
     if not relative_rmse > SIGNIFICANCE or (within_rounding is not None and within_rounding >= ROUNDING_SHARE):
