@@ -20,7 +20,9 @@ fit added; and whatever else the truth sets to a non-default value.  Tolerances:
 thickness within 2 % relative; emission compared as the emitted radiance luminance x colour, within
 2 % relative per channel.  A material is *recovered* when its structure is right and every compared
 parameter is within tolerance; a compared parameter that the fit reports as undetermined (``fit.undetermined``:
-the capture cannot tell its values apart) is shown but not held against it, and counted.
+the capture cannot tell its values apart) is shown but not held against it, and counted.  The summary also
+counts the fits whose ``fit.warnings`` report a misfit that is not noise (with the right structure, on clean
+data, below the significance floor, and on noisy data, white, a fit should not report one).
 
 Writes DIR/recovery.md, DIR/recovery.csv and the README section ``recovery`` (not with ``--limit`` or
 ``--quick``; ``--quick``: 2 materials, clean only, 32 px, DIR/recovery_quick.md/.csv).
@@ -196,7 +198,8 @@ def evaluate(name: str, noise: float, truth: Dict[str, Any], run: Dict[str, Any]
     if "error" in run:
         row.update(chosen="(failed)", structure_ok=False, relative_rmse=float("nan"), compile_s=float("nan"),
                    fit_s=float("nan"), converged=False, recovered=False, worst="", worst_error=float("inf"),
-                   out_of_tolerance=run["error"], parameters="", se_count=0, se_within_2=0, se_within_3=0)
+                   out_of_tolerance=run["error"], parameters="", se_count=0, se_within_2=0, se_within_3=0,
+                   misfit=False)
         return row
     doc = run["doc"]
     fit = doc["fit"]
@@ -234,7 +237,8 @@ def evaluate(name: str, noise: float, truth: Dict[str, Any], run: Dict[str, Any]
                compile_s=float(fit.get("compile_time_s", float("nan"))), fit_s=float(fit.get("wall_time_s", float("nan"))),
                converged=bool(fit.get("converged")), recovered=structure_ok and not bad, worst=worst,
                worst_error=error_of(worst, value_of(fitted, worst), value_of(truth, worst)) if worst else 0.0,
-               out_of_tolerance=", ".join(bad), parameters="; ".join(details))
+               out_of_tolerance=", ".join(bad), parameters="; ".join(details),
+               misfit=any("misfit that is not noise" in w for w in fit.get("warnings", ())))
     return row
 
 
@@ -276,6 +280,9 @@ def summary(rows: List[Dict[str, Any]]) -> str:
             f"converged {sum(r['converged'] for r in sel)} of {len(sel)}"
             + (f"; most often out of tolerance: {often}" if often else "")
             + f"; compared parameters reported undetermined (not counted): {n_undet}"
+            + f"; a misfit that is not noise reported for {sum(bool(r['misfit']) for r in sel)} of {len(sel)} "
+              f"({sum(bool(r['misfit']) for r in sel if r['structure_ok'])} of "
+              f"{sum(r['structure_ok'] for r in sel)} with the structure right)"
             + (f"; errors in units of the fit's standard errors (each channel of a compared value that has one, "
                f"structure right): {sum(int(r['se_within_2']) for r in sel)} of {sum(int(r['se_count']) for r in sel)} "
                f"within 2, {sum(int(r['se_within_3']) for r in sel)} within 3 (nominal 95 % and 99.7 %)"
