@@ -365,6 +365,8 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
         "worst_fitted": fitted.get(worst), "worst_true": truth.get(worst),
         "undetermined": ";".join(k for k in result.undetermined if k in free),
         "dropped": ";".join(dropped),
+        "misfit": ("-" if result.whiteness is None or result.whiteness.pairs < _fit.WHITE_MIN_PAIRS else
+                   "yes" if any("misfit that is not noise" in w for w in result.warnings) else "no"),
         "fit_time": fit_time,
     }
 
@@ -400,8 +402,9 @@ def _fmt_value(v) -> str:
 
 def table(rows: List[Dict[str, Any]]) -> str:
     lines = ["| case | dtype | structure (free entries) | non-finite BSDF / J start / J solution / solve | converged (iter.) "
-             "| relative RMSE | cond(J) | max error (parameter: fitted / true) | undetermined | fit time |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| relative RMSE | cond(J) | max error (parameter: fitted / true) | undetermined | misfit reported "
+             "| fit time |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         err = (f"{r['max_error']:.2g} ({r['worst']}: {_fmt_value(r['worst_fitted'])} / {_fmt_value(r['worst_true'])})"
                if r["worst"] else "-")
@@ -410,7 +413,7 @@ def table(rows: List[Dict[str, Any]]) -> str:
             f"{r['jac_start_nonfinite']} / {r['jac_solution_nonfinite']} / {r['solve_nonfinite']} | "
             f"{'yes' if r['converged'] else 'NO'} ({r['iterations']}) | {r['relative_rmse']:.1e} | "
             f"{r['condition']:.1e} | {err} | "
-            f"{r['undetermined'].replace(';', ', ') or '-'} | {r['fit_time']:.1f} s |")
+            f"{r['undetermined'].replace(';', ', ') or '-'} | {r['misfit']} | {r['fit_time']:.1f} s |")
     return "\n".join(lines)
 
 
@@ -432,6 +435,11 @@ def summary(rows: List[Dict[str, Any]], cases: Sequence[Case]) -> str:
            f"({n_values} BSDF values at the truth, {n_jac} Jacobian entries at the solutions, plus the Jacobians "
            f"at {len(_fit.ROUGHNESS_STARTS)} starts per fit). A case is hard when a value is non-finite, the fit "
            f"does not converge, cond(J) > {COND_LIMIT:.0e} or the largest parameter error exceeds {ERROR_LIMIT}."]
+    above = [r for r in rows if r["relative_rmse"] > _fit.SIGNIFICANCE]
+    out[0] += (f" Of the {len(above)} fits that end above a relative RMSE of {_fit.SIGNIFICANCE:g}, "
+               f"{sum(r['misfit'] == 'yes' for r in above)} report in their warnings a misfit that is not noise "
+               f"(\"misfit reported\"; '-': too few neighbouring pixels in the subset to tell); of the others, "
+               f"{sum(r['misfit'] == 'yes' for r in rows if r not in above)}.")
     if easy:
         out.append(f"Not hard in either dtype: {', '.join(easy)}.")
     if hard:
