@@ -535,7 +535,8 @@ def _misfit_warning(residual: np.ndarray, observed: np.ndarray, whiteness: Optio
     share, fraction = (float(np.sum(r2[dim]) / np.sum(r2)) if np.sum(r2) > 0 else 0.0), float(np.mean(dim))
     if share > 0.5 and share >= 2.0 * fraction:
         text += (f"; {100 * share:.0f} % of the squared residual is in the {100 * fraction:.0f} % of values "
-                 f"darker than {100 * floor:g} % of their channel's mean")
+                 f"darker than {100 * floor:g} % of their channel's mean (a larger weight_floor, "
+                 "--weight-floor, weighs them less)")
     return text
 
 

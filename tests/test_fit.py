@@ -126,6 +126,8 @@ def test_misfit_warning_conditions():
     r_dim = np.where(obs < 0.01, 1.0, 0.1)  # squares: 100 x 1 against 900 x 0.01
     text = _misfit_warning(r_dim, obs, smooth, 0.05, None)
     assert "92 % of the squared residual is in the 10 % of values darker than 1 %" in text, text
+    assert "--weight-floor" in text  # and what weighs them less
+    assert "darker than 5 %" in _misfit_warning(r_dim, obs, smooth, 0.05, None, floor=0.05)
 
 
 def test_the_weight_floor_is_an_option(plastic, plastic_fit, plastic_as_metal, tmp_path, capsys):
