@@ -196,12 +196,12 @@ def airy_reflectance(cos_i, n1, n2, n3_re, n3_im, thickness_nm, wavelengths_nm):
     e_re, e_im = _phasor(phi)
 
     def one(r12, r23):
-        # r = r12 + (1 - r12^2) r23 e / (1 + r12 r23 e)
-        x_re, x_im = _cmul(r23[0], r23[1], e_re, e_im)
-        num_re, num_im = (1.0 - r12 * r12) * x_re, (1.0 - r12 * r12) * x_im
-        q_re_, q_im_ = _cdiv(num_re, num_im, 1.0 + r12 * x_re, r12 * x_im)
-        t_re = r12 + q_re_
-        return t_re * t_re + q_im_ * q_im_
+        # r = (r12 + z) / (1 + r12 z), z = r23 e (r12 real), so |r|^2 = |r12 + z|^2 / |1 + r12 z|^2: one real
+        # division (|1 + r12 z| >= 1 - |r12| |z| > 0 but where |r12| = 1 at grazing incidence, hence the floor)
+        z_re, z_im = _cmul(r23[0], r23[1], e_re, e_im)
+        a_re, b_re, b_im = r12 + z_re, 1.0 + r12 * z_re, r12 * z_im
+        den = b_re * b_re + b_im * b_im
+        return (a_re * a_re + z_im * z_im) / jnp.where(den > _TINY2, den, _TINY2)
 
     reflectance = 0.5 * (one(r12_s, r23_s) + one(r12_p, r23_p))
     return jnp.where(tir, 1.0, jnp.clip(reflectance, 0.0, 1.0))
