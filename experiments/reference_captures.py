@@ -10,7 +10,7 @@ Two measures of an image error, over the used pixels of all images:
 * image rel. RMSE, sqrt(sum (ours - ref)^2 / sum ref^2): dominated by the brightest pixels;
 * per-pixel rel. RMSE, the fit's own ``relative_rmse`` (each pixel's error divided by its value plus
   1 % of the image mean, see ``openpbr_fit._fit``): every pixel counts alike, which is what the fit
-  minimises.
+  minimises at the default weight floor.
 A renderer difference confined to dim pixels shows in the second only, and a fit that trades the
 highlight for the dim pixels shows in the first.  "misfit reported": whether the fit's warnings say that
 its residual is not noise (above the significance floor and correlated between neighbouring pixels; the
@@ -100,7 +100,8 @@ def fit_table(folders):
         rel = image_rmse(r.predicted, np.asarray(r.samples.observed, dtype=float))
         misfit = "yes" if any("misfit that is not noise" in w for w in r.warnings) else "no"
         rows.append(f"| {folder.name} | {r.candidate.label} | {100 * rel:.3f} % | "
-                    f"{100 * r.metrics['relative_rmse']:.3f} % | {misfit} ({r.whiteness.correlation:.2f}) | "
+                    f"{100 * r.metrics['relative_rmse']:.3f} % | {misfit}"
+                    f"{f' ({r.whiteness.correlation:.2f})' if r.whiteness is not None else ''} | "
                     f"{wall:.0f} s ({r.compile_time:.0f} s) | {'; '.join(diffs)} |")
         print(rows[-1], flush=True)
         if rel > 0.02:

@@ -146,9 +146,12 @@ def masking_ablation(path):
     separable form, unchanged)."""
     from openpbr_fit._lobes import microfacet
 
+    import inspect
+
     saved = microfacet.ggx_reflection.__defaults__
+    assert list(inspect.signature(microfacet.ggx_reflection).parameters)[-1] == "height_correlated"
     _JITS.clear()
-    microfacet.ggx_reflection.__defaults__ = (True,)
+    microfacet.ggx_reflection.__defaults__ = saved[:-1] + (True,)
     try:
         per_group = compare(path)[0]
     finally:
@@ -177,7 +180,8 @@ def format_report(per_group, per_group_em, per_mat, elapsed, n_struct, worst=12,
         lines.append("")
         lines.append("Masking: the microfacet lobes use the separable Smith G2 = G1(wo) G1(wi), as the reference "
                      "does. With the height-correlated G2 = 1 / (1 + Λ(wo) + Λ(wi)) instead (Heitz 2014; "
-                     "`ggx_reflection(..., height_correlated=True)`, the albedo tables unchanged) the same "
+                     "`ggx_reflection(..., height_correlated=True)` in the reflection lobes, the transmission lobe "
+                     "and the albedo tables unchanged) the same "
                      "comparison gives median / p95 " + "; ".join(
                          f"{g} {100 * masking[g][0]:.2f} % / {100 * masking[g][1]:.2f} %"
                          for g in ("iso_", "ex_ opaque", "rand_pub_") if g in masking) + ".")

@@ -986,7 +986,9 @@ def fit(
       ``"metal+coat"`` / ``"dielectric+fuzz+emission"`` to fit exactly that structure.
     * ``dtype``: ``float32`` (fast) or ``float64``.
     * ``weight_floor``: the share of each channel's mean added to every value's magnitude in its
-      residual's weight (default 0.01; see the module docstring): larger weighs the dim values less.
+      residual's weight (default 0.01; see the module docstring): larger weighs the dim values less.  The
+      search's and the covariance's thresholds (``SIGNIFICANCE``, ``REFINE_BELOW``, the undetermined test)
+      are in units of these weighted residuals, so they move with it; the reported ``relative_rmse`` does not.
     """
     t_start = time.perf_counter()
     if solver not in SOLVERS:

@@ -140,9 +140,12 @@ def test_the_weight_floor_is_an_option(plastic, plastic_fit, plastic_as_metal, t
     assert r.metrics["relative_rmse"] <= 1e-4
     _check_recovered(r, PLASTIC)
     assert "+ 0.1 mean" in r.fit_section()["residual"] and "+ 0.01 mean" in plastic_fit.fit_section()["residual"]
-    # a misfit weighs less where the dim values weigh less: the fit minimised the new weights' cost
+    # the solve minimised the new weights' cost: under them its prediction beats the default floor's
     m = opf.fit(plastic, structure="metal", multistart=False, weight_floor=0.1)
-    assert m.candidate.cost < 0.9 * plastic_as_metal.candidate.cost
+    obs = np.asarray(m.samples.observed, dtype=float)
+    w = _weights(obs, 0.1)
+    cost = [float(np.sum(((np.asarray(x.predicted) - obs) * w) ** 2)) for x in (m, plastic_as_metal)]
+    assert cost[0] < 0.98 * cost[1], cost
     for bad in (0.0, -1.0, float("nan"), float("inf"), "x"):
         with pytest.raises(ValueError, match="weight_floor"):
             opf.fit(plastic, weight_floor=bad)

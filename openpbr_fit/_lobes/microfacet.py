@@ -16,8 +16,9 @@ Adobe's openpbr-bsdf reaches with its roughness clamp at 1e-3.  It changes alpha
 smooth derivative (d alpha / d r = 0 at r = 0).
 
 Masking: the lobes use the separable Smith G2 = G1(wo) G1(wi) by default (``HEIGHT_CORRELATED = False``), the
-form Adobe's openpbr-bsdf uses (it matches the reference data to ~2e-5, the height-correlated one is off by up to
-30 % at grazing angles); ``smith_g2`` is the height-correlated form of the API and can be selected per call.
+form Adobe's openpbr-bsdf uses (it matches the reference data to ~2e-5; experiments/reference_compare.py measures
+the height-correlated alternative); ``smith_g2`` is the height-correlated form of the API and can be selected per
+call.
 
 Numerics: the masking terms are written in the cancellation-free form
 

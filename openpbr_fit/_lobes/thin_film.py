@@ -197,11 +197,13 @@ def airy_reflectance(cos_i, n1, n2, n3_re, n3_im, thickness_nm, wavelengths_nm):
 
     def one(r12, r23):
         # r = (r12 + z) / (1 + r12 z), z = r23 e (r12 real), so |r|^2 = |r12 + z|^2 / |1 + r12 z|^2: one real
-        # division (|1 + r12 z| >= 1 - |r12| |z| > 0 but where |r12| = 1 at grazing incidence, hence the floor)
+        # division.  |1 + r12 z| >= 1 - |r12| |z| > 0 except where |r12| = 1 (grazing incidence) and z = -1/r12,
+        # where |r| = 1: a vanishing denominator gives 1 (its limit), through a safe division
         z_re, z_im = _cmul(r23[0], r23[1], e_re, e_im)
         a_re, b_re, b_im = r12 + z_re, 1.0 + r12 * z_re, r12 * z_im
         den = b_re * b_re + b_im * b_im
-        return (a_re * a_re + z_im * z_im) / jnp.where(den > _TINY2, den, _TINY2)
+        ok = den > _TINY2
+        return jnp.where(ok, (a_re * a_re + z_im * z_im) / jnp.where(ok, den, 1.0), 1.0)
 
     reflectance = 0.5 * (one(r12_s, r23_s) + one(r12_p, r23_p))
     return jnp.where(tir, 1.0, jnp.clip(reflectance, 0.0, 1.0))
