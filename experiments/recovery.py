@@ -53,6 +53,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import openpbr_fit as opf  # noqa: E402
 from openpbr_fit._disable import disabled  # noqa: E402
+from openpbr_fit._fit import MISFIT  # noqa: E402
 from openpbr_fit._parameters import PARAMETERS, defaults  # noqa: E402
 from _readme import replace_section  # noqa: E402
 
@@ -238,7 +239,7 @@ def evaluate(name: str, noise: float, truth: Dict[str, Any], run: Dict[str, Any]
                converged=bool(fit.get("converged")), recovered=structure_ok and not bad, worst=worst,
                worst_error=error_of(worst, value_of(fitted, worst), value_of(truth, worst)) if worst else 0.0,
                out_of_tolerance=", ".join(bad), parameters="; ".join(details),
-               misfit=any("misfit that is not noise" in w for w in fit.get("warnings", ())))
+               misfit=any(w.startswith(MISFIT) for w in fit.get("warnings", ())))
     return row
 
 

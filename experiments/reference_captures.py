@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT / "experiments"))
 
 import openpbr_fit as opf  # noqa: E402
 from _readme import replace_section  # noqa: E402
-from openpbr_fit._fit import _metrics  # noqa: E402  (the fit's own per-image and overall measures)
+from openpbr_fit._fit import MISFIT, _metrics  # noqa: E402  (_metrics: the fit's own measures)
 
 DEFAULT = ROOT.parent / "shared" / "reference" / "captures"
 SHOWN = ("base_metalness", "base_color", "base_diffuse_roughness", "specular_color", "specular_roughness",
@@ -98,7 +98,7 @@ def fit_table(folders):
             if name in r.free or truth[name] != r.parameters[name]:
                 diffs.append(f"{name} {_fmt(r.parameters[name])} / {_fmt(truth[name])}")
         rel = image_rmse(r.predicted, np.asarray(r.samples.observed, dtype=float))
-        misfit = "yes" if any("misfit that is not noise" in w for w in r.warnings) else "no"
+        misfit = "yes" if any(w.startswith(MISFIT) for w in r.warnings) else "no"
         rows.append(f"| {folder.name} | {r.candidate.label} | {100 * rel:.3f} % | "
                     f"{100 * r.metrics['relative_rmse']:.3f} % | {misfit}"
                     f"{f' ({r.whiteness.correlation:.2f})' if r.whiteness is not None else ''} | "

@@ -366,7 +366,7 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
         "undetermined": ";".join(k for k in result.undetermined if k in free),
         "dropped": ";".join(dropped),
         "misfit": ("-" if result.whiteness is None or result.whiteness.pairs < _fit.WHITE_MIN_PAIRS else
-                   "yes" if any("misfit that is not noise" in w for w in result.warnings) else "no"),
+                   "yes" if any(w.startswith(_fit.MISFIT) for w in result.warnings) else "no"),
         "fit_time": fit_time,
     }
 
@@ -438,8 +438,7 @@ def summary(rows: List[Dict[str, Any]], cases: Sequence[Case]) -> str:
     above = [r for r in rows if r["relative_rmse"] > _fit.SIGNIFICANCE]
     out[0] += (f" Of the {len(above)} fits that end above a relative RMSE of {_fit.SIGNIFICANCE:g}, "
                f"{sum(r['misfit'] == 'yes' for r in above)} report in their warnings a misfit that is not noise "
-               f"(\"misfit reported\"; '-': too few neighbouring pixels in the subset to tell); of the others, "
-               f"{sum(r['misfit'] == 'yes' for r in rows if r not in above)}.")
+               f"(\"misfit reported\"; '-': too few neighbouring pixels in the subset to tell; below it none can).")
     if easy:
         out.append(f"Not hard in either dtype: {', '.join(easy)}.")
     if hard:

@@ -81,7 +81,7 @@ def enable_compilation_cache(folder=None) -> Path:
 def _cmd_fit(args) -> int:
     import time
 
-    from ._fit import WEIGHT_FLOOR, fit
+    from ._fit import fit
 
     outputs = [Path(args.output)] + ([Path(args.mtlx)] if args.mtlx else [])
     for out in outputs:
@@ -91,9 +91,6 @@ def _cmd_fit(args) -> int:
         raise ValueError(f"-o {args.output}: the fitted material is written as .json (use --mtlx for MaterialX)")
     if args.mtlx and Path(args.mtlx).suffix.lower() != ".mtlx":
         raise ValueError(f"--mtlx {args.mtlx}: expected a .mtlx file name")
-    if not (args.weight_floor > 0.0 and args.weight_floor != float("inf")):  # (NaN fails the first test)
-        raise ValueError(f"--weight-floor {args.weight_floor}: expected a finite number > 0 "
-                         f"(default {WEIGHT_FLOOR:g})")
     if not args.no_cache:
         enable_compilation_cache()
     t0 = time.perf_counter()

@@ -96,6 +96,8 @@ FIXED_BY_DEFAULT = {
 UNOBSERVABLE_PREFIXES = ("transmission_", "subsurface_")
 """Reflection-only data say nothing about the interior: these are never fitted unless asked."""
 
+MISFIT = "the fit leaves a misfit that is not noise"
+"""How the warning of :func:`_misfit_warning` begins (what scripts look for in ``fit.warnings``)."""
 WEIGHT_FLOOR = 0.01
 """Default share of each channel's mean added to every value's magnitude in its residual's weight (see
 the module docstring).  The reported ``relative_rmse`` always uses 1 %, whatever the fit's floor."""
@@ -524,7 +526,7 @@ def _misfit_warning(residual: np.ndarray, observed: np.ndarray, whiteness: Optio
     how = ("its largest residuals are in isolated pixels" if whiteness.isolation > WHITE_ISOLATION else
            f"neighbouring pixels' residuals correlate {whiteness.correlation:.3f} ± {whiteness.error:.3f}, "
            "noise gives about 0")
-    text = (f"the fit leaves a misfit that is not noise (relative RMSE {relative_rmse:.3g}; {how}): these "
+    text = (f"{MISFIT} (relative RMSE {relative_rmse:.3g}; {how}): these "
             "parameters do not reproduce the images to within their noise (an effect outside the fitted "
             "structure or outside OpenPBR, another renderer's approximations, or an error in the capture's "
             "lights, geometry or colour space), and the standard errors, which treat the residual as noise, "
@@ -1000,8 +1002,8 @@ def fit(
     except (TypeError, ValueError):
         floor_ok = False
     if not floor_ok:
-        raise ValueError(f"weight_floor {weight_floor!r}: expected a finite number > 0 (the share of each "
-                         f"channel's mean in every residual's weight; default {WEIGHT_FLOOR:g})")
+        raise ValueError(f"weight_floor (--weight-floor) {weight_floor!r}: expected a finite number > 0 (the share "
+                         f"of each channel's mean in every residual's weight; default {WEIGHT_FLOOR:g})")
     weight_floor = float(weight_floor)
     say = progress or (lambda msg: None)
     samples = data if isinstance(data, Samples) else load_samples(data)
@@ -1159,8 +1161,9 @@ def fit(
             screener = "lm" if screen else solver
             label = "+".join((base,) + tuple(layers)) + (" (all samples)" if final else "")
             cancelled = (lambda: False) if final or round_over is None else round_over.is_set
-            # the subset's cost at the floor; a refine on every sample follows a coarse search's choice
-            at_floor = 0.5 * m_data * variance_floor if coarse and not final else None
+            floor_cost = 0.5 * m_data * variance_floor  # the subset's cost at the floor
+            # (the halving stops there when a refine on every sample follows a coarse search's choice)
+            at_floor = floor_cost if coarse and not final else None
             normal_all = None  # the normal equations at u over every sample, when the noise test computed them
 
             shapes = []  # (partition, values, u) of this candidate's first start: what its results' functions take
@@ -1171,7 +1174,7 @@ def fit(
                 # this candidate's solves comes through here)
                 if final or not math.isfinite(c):
                     return
-                if 2.0 * c / m_data > variance_floor:
+                if c > floor_cost:
                     if (shapes and parent is not None and round_over is not None and round_over.index == 0
                             and c <= LIKELY_SHARE * parent.cost):
                         prebuild(key, s, *shapes[0])  # likely the chosen one, though not at the floor (yet)

@@ -100,7 +100,9 @@ def test_a_misfit_that_is_not_noise_is_reported(plastic_fit, plastic_as_metal):
     assert not plastic_fit.warnings, plastic_fit.warnings
     r = plastic_as_metal
     assert r.metrics["relative_rmse"] > 0.01 and not r.whiteness.plausible
-    misfit = [w for w in r.warnings if "misfit that is not noise" in w]
+    from openpbr_fit._fit import MISFIT
+
+    misfit = [w for w in r.warnings if w.startswith(MISFIT)]
     assert len(misfit) == 1 and "understate the uncertainty" in misfit[0], r.warnings
     assert f"{r.whiteness.correlation:.3f}" in misfit[0]
     assert "darker than 1 %" not in misfit[0]  # the misfit is in the lit values, not in the dim ones
