@@ -108,7 +108,7 @@ def relative_errors(ours, ref):
     return err[keep].ravel()
 
 
-def compare(path, worst=12):
+def compare(path, worst=12, masking="separable"):
     d = _load(path)
     pnames = [str(x) for x in d["param_names"]]
     mats = [str(x) for x in d["material_names"]]
@@ -118,7 +118,7 @@ def compare(path, worst=12):
     t0 = time.time()
     for m, name in enumerate(mats):
         params = material_parameters(pnames, d["params"][m])
-        s = structure_of(params)
+        s = structure_of(params).with_masking(masking)
         jp = {k: (jnp.asarray(v) if not isinstance(v, bool) else v) for k, v in params.items()}
         jp.pop("geometry_thin_walled")
         val, em = _evaluator(s)(jp, jnp.asarray(d["wo"][m]), jnp.asarray(d["wi"][m]))
@@ -141,22 +141,9 @@ TARGETS = {"iso_": (0.01, 0.05), "ex_ opaque": (0.03, 0.10), "rand_pub_": (0.03,
 
 
 def masking_ablation(path):
-    """Per group (median, p95) with the lobes' height-correlated Smith G2 instead of the separable default
-    (``microfacet.ggx_reflection(..., height_correlated=True)``; the albedo tables, integrated with the
-    separable form, unchanged)."""
-    from openpbr_fit._lobes import microfacet
-
-    import inspect
-
-    saved = microfacet.ggx_reflection.__defaults__
-    assert list(inspect.signature(microfacet.ggx_reflection).parameters)[-1] == "height_correlated"
-    _JITS.clear()
-    microfacet.ggx_reflection.__defaults__ = saved[:-1] + (True,)
-    try:
-        per_group = compare(path)[0]
-    finally:
-        microfacet.ggx_reflection.__defaults__ = saved
-        _JITS.clear()
+    """Per group (median, p95) with the model's other masking form, ``masking="height_correlated"`` (every
+    microfacet lobe and the albedo tables behind its energy balance)."""
+    per_group = compare(path, masking="height_correlated")[0]
     return {g: (float(np.median(np.concatenate(e))), float(np.percentile(np.concatenate(e), 95)))
             for g, e in per_group.items()}
 
@@ -178,11 +165,10 @@ def format_report(per_group, per_group_em, per_mat, elapsed, n_struct, worst=12,
                  f"left out; float64, {n_struct} distinct structures, {elapsed:.0f} s.")
     if masking:
         lines.append("")
-        lines.append("Masking: the microfacet lobes use the separable Smith G2 = G1(wo) G1(wi), as the reference "
-                     "does. With the height-correlated G2 = 1 / (1 + Λ(wo) + Λ(wi)) instead (Heitz 2014; "
-                     "`ggx_reflection(..., height_correlated=True)` in the reflection lobes, the transmission lobe "
-                     "and the albedo tables unchanged) the same "
-                     "comparison gives median / p95 " + "; ".join(
+        lines.append("Masking: by default the microfacet lobes use the separable Smith G2 = G1(wo) G1(wi), as the "
+                     "reference does (the table above). With the model's other form, `masking=\"height_correlated\"` "
+                     "(G2 = 1 / (1 + Λ(wo) + Λ(wi)), Heitz 2014, in every microfacet lobe and in the albedo tables "
+                     "of its energy balance), the same comparison gives median / p95 " + "; ".join(
                          f"{g} {100 * masking[g][0]:.2f} % / {100 * masking[g][1]:.2f} %"
                          for g in ("iso_", "ex_ opaque", "rand_pub_") if g in masking) + ".")
     lines.append("")

@@ -6,7 +6,8 @@ Public API (everything else lives in private ``_`` modules):
 * :func:`disabled` — the parameters the current values make irrelevant.
 * :class:`Partition`, :func:`to_constrained`, :func:`to_unconstrained` — reparameterisation.
 * :class:`Material` — material values, JSON and MaterialX I/O.
-* :func:`evaluate_bsdf`, :func:`evaluate_emission`, :class:`Structure`, :func:`structure_of` — the BSDF.
+* :func:`evaluate_bsdf`, :func:`evaluate_emission`, :class:`Structure`, :func:`structure_of` — the BSDF;
+  ``MASKINGS`` — its masking forms.
 * :func:`load_capture`, :func:`load_merl`, :func:`load_table`, :func:`load_samples`, :class:`Samples` — data.
 * :func:`render_capture`, :func:`write_capture` — synthetic captures from a material.
 * :func:`fit`, :class:`FitResult` — the fitter; :func:`compiler_options` — the XLA options it compiles with
@@ -14,7 +15,7 @@ Public API (everything else lives in private ``_`` modules):
 """
 
 from ._aot import compiler_options
-from ._bsdf import Structure, evaluate_bsdf, evaluate_emission, structure_of
+from ._bsdf import MASKINGS, Structure, evaluate_bsdf, evaluate_emission, structure_of
 from ._capture import (
     CaptureError,
     CaptureWarning,
@@ -44,7 +45,7 @@ __all__ = [
     "disabled", "RULES",
     "Partition", "to_constrained", "to_unconstrained",
     "Material", "MaterialWarning", "MaterialFileError", "ParameterError", "validate_mtlx_string",
-    "Structure", "structure_of", "evaluate_bsdf", "evaluate_emission",
+    "Structure", "structure_of", "evaluate_bsdf", "evaluate_emission", "MASKINGS",
     "Samples", "CaptureError", "CaptureWarning", "load_capture", "load_merl", "load_table", "load_samples",
     "read_capture_description", "write_merl", "write_table",
     "render_capture", "write_capture",

@@ -51,7 +51,7 @@ absent from the traced computation, e.g. ``jax.jit(evaluate_bsdf, static_argname
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from typing import Any, Mapping, Optional
 
 import jax
@@ -77,11 +77,12 @@ from ._lobes.fresnel import (
     specular_weighted_ior,
 )
 from ._lobes.fuzz import fuzz_albedo, fuzz_reflection_and_albedo
-from ._lobes.microfacet import alpha_from_roughness, ggx_reflection, isotropic_alpha
+from ._lobes.microfacet import MASKINGS, alpha_from_roughness, ggx_reflection, isotropic_alpha
 from ._lobes.thin_film import thin_film_conductor, thin_film_dielectric
 from ._lobes import transmission as _tr
 
-__all__ = ["Structure", "FULL_OPAQUE", "structure_of", "evaluate_bsdf", "evaluate_emission", "resolve_parameters"]
+__all__ = ["Structure", "FULL_OPAQUE", "MASKINGS", "masking_flag", "structure_of", "evaluate_bsdf", "evaluate_emission",
+           "resolve_parameters"]
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,9 @@ class Structure:
     slabs.  transmission_tint: transmission_depth = 0 (transmission_color tints the BTDF).  dispersion:
     per-channel IOR of the BTDF.  coat, fuzz, thin_film, emission: those layers.  thin_walled: the
     boolean.  anisotropic / coat_anisotropic: non-zero roughness anisotropy.  opacity: geometry_opacity < 1.
+    height_correlated: not a lobe but the masking form of every microfacet lobe and of the albedo tables behind
+    the energy balance (``masking`` ``"height_correlated"``; default False, ``"separable"``: see
+    ``_lobes/microfacet.py``); it is not derived from the parameters.
     """
 
     metal: bool = False
@@ -112,10 +116,29 @@ class Structure:
     anisotropic: bool = False
     coat_anisotropic: bool = False
     opacity: bool = False
+    height_correlated: bool = False
+
+    @property
+    def masking(self) -> str:
+        """The masking form by name (one of ``MASKINGS``)."""
+        return MASKINGS[int(self.height_correlated)]
+
+    def with_masking(self, masking: Optional[str]) -> "Structure":
+        """This structure with the masking form ``masking`` (a name of ``MASKINGS``; None keeps it)."""
+        if masking is None:
+            return self
+        return replace(self, height_correlated=masking_flag(masking))
 
     def on(self) -> tuple:
         """Names of the flags that are set."""
         return tuple(f.name for f in fields(self) if getattr(self, f.name))
+
+
+def masking_flag(masking: str) -> bool:
+    """``height_correlated`` for a masking name; ValueError naming the allowed values otherwise."""
+    if masking not in MASKINGS:
+        raise ValueError(f"masking {masking!r}: expected one of {', '.join(repr(m) for m in MASKINGS)}")
+    return masking == MASKINGS[1]
 
 
 #: Every opaque lobe on (metal, dielectric specular + diffuse, coat, fuzz, thin film, emission, anisotropy).
@@ -278,7 +301,7 @@ def _prepare(p, s: Structure):
         # Multiple-scattering compensation uses the average Fresnel of the (film-free) F82 lobe.
         b.f_avg = metal_average_fresnel(b.f0_metal, p["specular_color"])
     if s.dielectric and s.specular:
-        b.e_avg = dielectric_average_albedo(b.alpha, b.eta)
+        b.e_avg = dielectric_average_albedo(b.alpha, b.eta, s.height_correlated)
         if s.thin_film:
             b.n_b_abs = b.eta * b.n_out
     if s.coat:
@@ -292,10 +315,11 @@ def _prepare(p, s: Structure):
     return b
 
 
-def _specular_albedos(b, mu_o, mu_i):
+def _specular_albedos(s: Structure, b, mu_o, mu_i):
     """E_s(mu_o), E_s(|mu_i|) and <E_s> of the untinted dielectric specular lobe."""
     mu_o, mu_i = jnp.broadcast_arrays(mu_o, jnp.abs(mu_i))
-    e = dielectric_albedo(jnp.stack([mu_o, mu_i]), b.alpha, b.eta)  # one table lookup for both cosines
+    # one table lookup for both cosines
+    e = dielectric_albedo(jnp.stack([mu_o, mu_i]), b.alpha, b.eta, s.height_correlated)
     return e[0], e[1], b.e_avg
 
 
@@ -313,7 +337,7 @@ def _base_substrate(p, s: Structure, b, wo, wi):
     total = jnp.zeros(jnp.broadcast_shapes(wo.shape, wi.shape), dtype)
     need_refl = s.metal or s.specular
     if need_refl:
-        spec_val, cos_d = ggx_reflection(wo, wi, b.alpha_t, b.alpha_b)
+        spec_val, cos_d = ggx_reflection(wo, wi, b.alpha_t, b.alpha_b, s.height_correlated)
     film_w = p["thin_film_weight"][..., None] if s.thin_film else None
     n_out = b.n_out
 
@@ -326,7 +350,8 @@ def _base_substrate(p, s: Structure, b, wo, wi):
         f_metal = materialise_primal(f_metal)
         metal = f_metal * spec_val[..., None]
         # Multiple-scattering compensation with the average Fresnel of the (film-free) F82 lobe.
-        metal = metal + p["specular_weight"][..., None] * ggx_ms_compensation(wo, wi, b.alpha, b.f_avg)
+        metal = metal + p["specular_weight"][..., None] * ggx_ms_compensation(wo, wi, b.alpha, b.f_avg,
+                                                                              s.height_correlated)
         metal = materialise_primal(metal)
         total = total + M[..., None] * metal if s.dielectric else metal
 
@@ -352,7 +377,7 @@ def _base_substrate(p, s: Structure, b, wo, wi):
                 F = lerp(F, film3[0], film_w)
             F = materialise_primal(F)
             diel = diel + p["specular_color"] * F * spec_val[..., None]
-            e_o, e_i, e_avg = _specular_albedos(b, mu_o, mu_i)
+            e_o, e_i, e_avg = _specular_albedos(s, b, mu_o, mu_i)
             if s.thin_film:
                 # The film changes the specular albedo; scale it by the ratio of film to plain Fresnel at
                 # the view / light angle so that the diffuse keeps the energy balance (approximation).
@@ -392,7 +417,7 @@ def _base_substrate(p, s: Structure, b, wo, wi):
             if not s.thin_walled:
                 # Multiple scattering between the microfacets of the rough interface (reflection tinted like
                 # the specular, transmission like the BTDF), as the translucent slab has no diffuse to absorb it.
-                ms = dielectric_ms_compensation(wo, wi, b.alpha, b.eta_refr)[..., None]
+                ms = dielectric_ms_compensation(wo, wi, b.alpha, b.eta_refr, s.height_correlated)[..., None]
                 tint = p["transmission_color"] if s.transmission_tint else 1.0
                 ms_tint = jnp.where((wi[..., 2] > 0.0)[..., None], p["specular_color"], tint)
                 diel = diel + T[..., None] * ms_tint * ms
@@ -417,15 +442,16 @@ def _transmission(p, s: Structure, b, wo, wi):
     if s.thin_walled:
         # Thin sheet: unrefracted rough lobe times the sheet transmittance (1-R)/(1+R) and the absorption
         # transmission_color^(1/cos theta_t) (spec "Thin-walled mode").
-        lobe = _tr.thin_walled_specular_transmission(wo, wi, b.alpha_t, b.alpha_b)
+        lobe = _tr.thin_walled_specular_transmission(wo, wi, b.alpha_t, b.alpha_b, s.height_correlated)
         mu_o = jnp.clip(wo[..., 2], 0.0, 1.0)
         return _tr.thin_walled_transmittance(mu_o, eta_refr, p["transmission_color"]) * lobe[..., None]
     tint = p["transmission_color"] if s.transmission_tint else jnp.ones_like(p["transmission_color"])
     if s.dispersion:
         etas = _tr.dispersion_iors(eta_refr, p["transmission_dispersion_scale"],
                                    p["transmission_dispersion_abbe_number"])
-        return tint * _tr.rough_dielectric_transmission_rgb(wo, wi, b.alpha_t, b.alpha_b, etas)
-    return tint * _tr.rough_dielectric_transmission(wo, wi, b.alpha_t, b.alpha_b, eta_refr)[..., None]
+        return tint * _tr.rough_dielectric_transmission_rgb(wo, wi, b.alpha_t, b.alpha_b, etas, s.height_correlated)
+    return tint * _tr.rough_dielectric_transmission(wo, wi, b.alpha_t, b.alpha_b, eta_refr,
+                                                    s.height_correlated)[..., None]
 
 
 def _base_normal_albedo(p, s: Structure, b):
@@ -457,9 +483,9 @@ def _coat_terms(p, s: Structure, b, wo, wi):
     mu_i = wi[..., 2]
     n_c = p["coat_ior"]
     C = p["coat_weight"]
-    val, cos_d = ggx_reflection(wo, wi, b.coat_alpha_t, b.coat_alpha_b)
+    val, cos_d = ggx_reflection(wo, wi, b.coat_alpha_t, b.coat_alpha_b, s.height_correlated)
     f_coat = val * fresnel_dielectric(cos_d, n_c)
-    e_coat = dielectric_albedo(mu_o, b.coat_alpha, n_c)
+    e_coat = dielectric_albedo(mu_o, b.coat_alpha, n_c, s.height_correlated)
     t_coat = _coat.coat_transmittance(jnp.abs(mu_i), mu_o, p["coat_color"], n_c)
     scale = lerp(1.0, t_coat * (1.0 - e_coat)[..., None], C[..., None])
     k = _coat.internal_reflection_coefficient(mu_o, n_c, b.base_roughness)
@@ -469,15 +495,18 @@ def _coat_terms(p, s: Structure, b, wo, wi):
     return f_coat, scale
 
 
-def evaluate_bsdf(parameters: Optional[Mapping[str, Any]], wo, wi, structure: Optional[Structure] = None):
+def evaluate_bsdf(parameters: Optional[Mapping[str, Any]], wo, wi, structure: Optional[Structure] = None, *,
+                  masking: Optional[str] = None):
     """OpenPBR BSDF value f(wo, wi) |cos theta_i| (RGB, shape (..., 3)).
 
     parameters: mapping identifier -> python float / bool / 3-tuple / jax array (floats (...), colours
     (..., 3)); missing entries take the spec defaults.  wo, wi: (..., 3) unit vectors in the local frame
     (n = +z).  structure: the static lobe set; derived with :func:`structure_of` when None (needs concrete
-    parameter values).  dtype follows wo/wi and the parameters.
+    parameter values).  masking: ``"separable"`` (the default) or ``"height_correlated"``, the Smith
+    masking-shadowing form of the microfacet lobes (None: the structure's, separable unless it says otherwise).
+    dtype follows wo/wi and the parameters.
     """
-    s = structure_of(parameters) if structure is None else structure
+    s = (structure_of(parameters) if structure is None else structure).with_masking(masking)
     wo = jnp.asarray(wo)
     wi = jnp.asarray(wi)
     dtype = _dtype_of(wo, wi, *_array_values(parameters))

@@ -102,7 +102,7 @@ def _cmd_fit(args) -> int:
     result = fit(
         args.folder, solver=args.solver, init=args.init, freeze=_parse_freeze(args.freeze), free=args.free or (),
         structure=args.structure, dtype=args.dtype, max_steps=args.max_steps, multistart=not args.no_multistart,
-        max_samples=args.max_samples, weight_floor=args.weight_floor, progress=progress,
+        max_samples=args.max_samples, weight_floor=args.weight_floor, masking=args.masking, progress=progress,
     )
     result.material.save(args.output, overwrite=args.force)
     if args.mtlx:
@@ -129,9 +129,17 @@ def _cmd_render(args) -> int:
     if bool(args.like) == bool(args.scene):
         raise ValueError("give exactly one of --like FOLDER (copy an existing capture's set-up) or --scene SCENE.json")
     out = write_capture(args.output, args.material, args.like or args.scene, noise=args.noise, seed=args.seed,
-                        fmt=args.format, overwrite=args.force)
+                        fmt=args.format, overwrite=args.force, masking=args.masking)
     print(f"wrote capture folder {out}", file=sys.stderr)
     return 0
+
+
+def _masking_option(p) -> None:
+    from ._bsdf import MASKINGS
+
+    p.add_argument("--masking", default=MASKINGS[0], choices=MASKINGS,
+                   help="Smith masking-shadowing form of the microfacet lobes (default: %(default)s; use the "
+                        "form of the renderer the material is for)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -174,6 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weight-floor", type=float, default=WEIGHT_FLOOR, metavar="SHARE",
                    help="share of each channel's mean added to every value in its residual's weight; larger "
                         f"weighs the dim values less (default {WEIGHT_FLOOR:g})")
+    _masking_option(p)
     p.add_argument("--no-multistart", action="store_true", help="a single start instead of a roughness search")
     p.add_argument("--no-cache", action="store_true", help="do not use JAX's persistent compilation cache")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -191,6 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, help="relative Gaussian noise level, e.g. 0.01 (default 0)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument("--format", default="exr", choices=("exr", "png"), help="exr (float) or png (8-bit sRGB)")
+    _masking_option(p)
     p.add_argument("--force", action="store_true", help="replace OUTPUT if it exists")
     p.set_defaults(func=_cmd_render)
     return parser

@@ -68,7 +68,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from ._bsdf import Structure, evaluate_bsdf, evaluate_emission, structure_of
+from ._bsdf import MASKINGS, Structure, evaluate_bsdf, evaluate_emission, masking_flag, structure_of
 from ._capture import Samples, load_samples, predicted
 from ._disable import disabled
 from ._material import Material
@@ -785,6 +785,7 @@ class FitResult:
         return {
             "solver": self.solver,
             "structure": self.candidate.label,
+            "masking": self.structure.masking,
             "converged": self.converged,
             "iterations": self.iterations,
             "wall_time_s": round(self.wall_time, 3),
@@ -977,6 +978,7 @@ def fit(
     multistart: bool = True,
     max_samples: Optional[int] = None,
     weight_floor: float = WEIGHT_FLOOR,
+    masking: str = MASKINGS[0],
     progress: Optional[Callable[[str], None]] = None,
 ) -> FitResult:
     """Fit an OpenPBR material to ``data`` (a capture folder, MERL/table file, or :class:`Samples`).
@@ -991,6 +993,9 @@ def fit(
       residual's weight (default 0.01; see the module docstring): larger weighs the dim values less.  The
       search's and the covariance's thresholds (``SIGNIFICANCE``, ``REFINE_BELOW``, the undetermined test)
       are in units of these weighted residuals, so they move with it; the reported ``relative_rmse`` does not.
+    * ``masking``: the Smith masking-shadowing form of the model's microfacet lobes, ``"separable"`` (default)
+      or ``"height_correlated"`` (see :func:`~openpbr_fit.evaluate_bsdf`); fit with the form of the renderer
+      the material is for.
     """
     t_start = time.perf_counter()
     if solver not in SOLVERS:
@@ -1005,6 +1010,10 @@ def fit(
         raise ValueError(f"weight_floor (--weight-floor) {weight_floor!r}: expected a finite number > 0 (the share "
                          f"of each channel's mean in every residual's weight; default {WEIGHT_FLOOR:g})")
     weight_floor = float(weight_floor)
+    try:
+        masking_flag(masking)
+    except ValueError as e:
+        raise ValueError(f"{e} (--masking)") from None
     say = progress or (lambda msg: None)
     samples = data if isinstance(data, Samples) else load_samples(data)
     if max_samples is not None:
@@ -1123,7 +1132,7 @@ def fit(
             for k, x in freeze.items():
                 values0[k] = start[k]
             fr, frozen_why = _free_for(values0, base, free, tuple(freeze))
-            s = structure_of(values0)
+            s = structure_of(values0).with_masking(masking)
 
             def problem_at(v: Mapping[str, Any]):
                 """(values, partition, problem, u0) of a start at the values v, the free parameters kept off
@@ -1739,7 +1748,7 @@ def fit(
         warnings_out.append(misfit)
     wall = time.perf_counter() - t_start
     result = FitResult(
-        material=material, structure=structure_of(values), candidate=best, candidates=candidates,
+        material=material, structure=structure_of(values).with_masking(masking), candidate=best, candidates=candidates,
         free=free_out, frozen=f["frozen_why"], disabled=tuple(sorted(off)), undetermined=undetermined,
         std_errors=std, correlations=correlations, metrics=metrics, per_image=per_image,
         samples_used=len(samples), samples_dropped=samples.dropped.as_dict(), solver=solver,

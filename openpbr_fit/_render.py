@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _aot, _colour
-from ._bsdf import evaluate_bsdf, evaluate_emission, structure_of
+from ._bsdf import MASKINGS, evaluate_bsdf, evaluate_emission, masking_flag, structure_of
 from ._capture import CaptureDescription, compute_geometry, light_at, read_capture_description, rgb_to_acescg_matrix
 from ._material import Material, new_file_mode
 
@@ -44,9 +44,10 @@ def _material(material) -> Material:
     return Material(material)
 
 
-def render_capture(material, description, *, chunk: int = 65536) -> Dict[str, Any]:
+def render_capture(material, description, *, chunk: int = 65536, masking: str = MASKINGS[0]) -> Dict[str, Any]:
     """Render every image of a capture description (a folder, a capture.json path or a
-    :class:`CaptureDescription`) with ``material``.
+    :class:`CaptureDescription`) with ``material`` (``masking``: the microfacet lobes' masking form, see
+    :func:`~openpbr_fit.evaluate_bsdf`).
 
     Returns ``{"images": [(H, W, 3) float64 arrays in the description's linear colour space,
     after exposure], "hit": (H, W) bool}``.  For ``srgb_texture`` captures the images are linear
@@ -55,7 +56,7 @@ def render_capture(material, description, *, chunk: int = 65536) -> Dict[str, An
     desc = _describe(description)
     mat = _material(material)
     params = mat.parameters
-    structure = structure_of(params)
+    structure = structure_of(params).with_masking(masking)
     cam = desc.camera
     w, h = cam.width, cam.height
     geom = compute_geometry(cam, desc.geometry)
@@ -134,7 +135,7 @@ def _write_image(path: Path, data: np.ndarray, fmt: str) -> None:
 
 
 def write_capture(out, material, description, *, noise: float = 0.0, seed: int = 0, fmt: str = "exr",
-                  overwrite: bool = False) -> Path:
+                  overwrite: bool = False, masking: str = MASKINGS[0]) -> Path:
     """Render ``material`` like ``description`` and write a complete capture folder at ``out``.
 
     ``fmt="exr"`` writes float EXR in the description's colour space (``srgb_texture`` becomes
@@ -145,12 +146,13 @@ def write_capture(out, material, description, *, noise: float = 0.0, seed: int =
         raise ValueError(f"format {fmt!r}: allowed {', '.join(FORMATS)}")
     if noise < 0 or not np.isfinite(noise):
         raise ValueError(f"noise {noise}: expected a relative noise level >= 0")
+    masking_flag(masking)  # a bad name fails before anything is rendered or written
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (CLI: --force) to replace it")
     desc = _describe(description)
     mat = _material(material)
-    rendered = render_capture(mat, desc)
+    rendered = render_capture(mat, desc, masking=masking)
     rng = np.random.default_rng(seed)
     with open(desc.json_path, encoding="utf-8") as fh:
         doc = json.load(fh)

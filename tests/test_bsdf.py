@@ -202,13 +202,19 @@ FURNACE = {
 FURNACE_TOL = {"white_metal_thin_film": 0.03, "white_diffuse_thin_film": 0.03}
 
 
-@pytest.mark.parametrize("name", sorted(FURNACE))
-def test_white_furnace(name):
+# The configurations whose balance rests on the albedo tables (metal compensation, the diffuse under the specular,
+# the coat): checked with the height-correlated masking form too.
+FURNACE_BY_TABLES = ("white_metal", "white_diffuse_dielectric", "white_diffuse_coated", "white_metal_coated")
+
+
+@pytest.mark.parametrize("name,masking", [(n, "separable") for n in sorted(FURNACE)]
+                         + [(n, "height_correlated") for n in FURNACE_BY_TABLES])
+def test_white_furnace(name, masking):
     with _x64():
         errs = []
         for r in (0.2, 0.5, 1.0):
             params = defaults() | FURNACE[name] | {"specular_roughness": r}
-            s = structure_of(params)
+            s = structure_of(params).with_masking(masking)
             alpha = max(r * r, 0.02)
             if s.coat:
                 alpha = min(alpha, max(params["coat_roughness"] ** 2, 0.02))
@@ -276,10 +282,12 @@ def test_zero_below_horizon():
             assert np.all(np.asarray(f) == 0.0)
 
 
-def test_reciprocity_without_coat_and_fuzz():
+@pytest.mark.parametrize("height_correlated", [False, True], ids=["separable", "height_correlated"])
+def test_reciprocity_without_coat_and_fuzz(height_correlated):
     rng = np.random.default_rng(5)
     wo, wi = _pairs(64, 2)
-    s = Structure(metal=True, dielectric=True, specular=True, diffuse=True, anisotropic=True)
+    s = Structure(metal=True, dielectric=True, specular=True, diffuse=True, anisotropic=True,
+                  height_correlated=height_correlated)
     with _x64():
         for _ in range(3):
             p = _random_opaque(rng) | dict(coat_weight=0.0, fuzz_weight=0.0, thin_film_weight=0.0)
@@ -370,8 +378,10 @@ BULK_TRANSLUCENT = Structure(metal=True, dielectric=True, specular=True, diffuse
 @pytest.mark.parametrize(
     "structure,dtype",
     # thin_walled-f64 has every opaque lobe too, so the opaque model is covered in both dtypes.
-    [(FULL_OPAQUE, "float32"), (BULK_TRANSLUCENT, "float32"), (THIN_TRANSLUCENT, "float64")],
-    ids=["opaque-f32", "bulk_translucent-f32", "thin_walled-f64"],
+    # The height-correlated masking form: every lobe of the bulk model in float32 (the riskier dtype).
+    [(FULL_OPAQUE, "float32"), (BULK_TRANSLUCENT, "float32"), (THIN_TRANSLUCENT, "float64"),
+     (BULK_TRANSLUCENT.with_masking("height_correlated"), "float32")],
+    ids=["opaque-f32", "bulk_translucent-f32", "thin_walled-f64", "bulk_translucent-height_correlated-f32"],
 )
 def test_finite_values_and_jacobians_at_bounds(structure, dtype):
     """Values and Jacobians w.r.t. every float and colour parameter are finite at the closed bounds (all low, all
@@ -454,3 +464,23 @@ def test_static_specialisation():
     assert structure_of(dict(emission_luminance=0.0, fuzz_weight=0.0)).emission is False
     n_small, n_full = _equations(diffuse_only), _equations(FULL_OPAQUE)
     assert n_small < 0.25 * n_full, (n_small, n_full)
+
+
+def test_masking_option():
+    """evaluate_bsdf(..., masking=...) selects the lobes' masking form: the height-correlated G2 is larger where
+    both directions are grazing (so is a rough metal's value there), equal at normal incidence up to the
+    compensation lobe; the structure carries the choice; a wrong name is refused with the allowed values."""
+    p = defaults() | dict(base_metalness=1.0, base_color=WHITE, specular_color=WHITE, specular_roughness=0.7)
+    wo = np.stack([direction(80.0, 0.0), direction(0.0)])
+    wi = np.stack([direction(80.0, 150.0), direction(0.0)])
+    with _x64():
+        s = structure_of(p)
+        sep = np.asarray(evaluate_bsdf(p, jnp.asarray(wo), jnp.asarray(wi)))
+        cor = np.asarray(evaluate_bsdf(p, jnp.asarray(wo), jnp.asarray(wi), masking="height_correlated"))
+        via = np.asarray(evaluate_bsdf(p, jnp.asarray(wo), jnp.asarray(wi), s.with_masking("height_correlated")))
+    np.testing.assert_array_equal(cor, via)
+    assert s.masking == "separable" and s.with_masking("height_correlated").masking == "height_correlated"
+    assert np.all(cor[0] > 1.05 * sep[0]), (sep, cor)
+    np.testing.assert_allclose(cor[1], sep[1], rtol=0.02)
+    with pytest.raises(ValueError, match="separable.*height_correlated"):
+        evaluate_bsdf(p, jnp.asarray(wo), jnp.asarray(wi), masking="smith")

@@ -174,6 +174,36 @@ def test_metal_is_recovered(tmp_path_factory, scene):
     _check_recovered(r, {k: v for k, v in GOLD.items() if k != "base_metalness"})
 
 
+def test_masking_option_fits_a_capture_of_that_form(tmp_path_factory, scene, tmp_path, capsys):
+    """A rough metal rendered with the height-correlated masking (`render --masking`) is reproduced and recovered
+    by a fit with the same form (`fit --masking`), recorded in the fit section; the default separable form
+    cannot reproduce it as well.  A wrong form is refused before anything is written."""
+    truth = dict(GOLD, specular_roughness=0.6)
+    cap = tmp_path_factory.mktemp("cap") / "gold_hc"
+    assert main(["render", _material_file(tmp_path, truth), "--like", str(scene),
+                 "-o", str(cap), "--masking", "height_correlated"]) == 0
+    r = opf.fit(cap, structure="metal", masking="height_correlated")
+    assert r.material.fit["masking"] == "height_correlated"
+    assert r.metrics["relative_rmse"] <= 1e-4
+    _check_recovered(r, {k: v for k, v in truth.items() if k != "base_metalness"})
+    other = opf.fit(cap, structure="metal")
+    assert other.material.fit["masking"] == "separable"
+    assert other.metrics["relative_rmse"] > 10 * max(r.metrics["relative_rmse"], 1e-5)
+    out = tmp_path / "m.json"
+    with pytest.raises(SystemExit) as stop:  # argparse's choices
+        main(["fit", str(cap), "-o", str(out), "--masking", "smith", "--no-cache"])
+    assert stop.value.code == 2
+    assert "--masking" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(ValueError, match="height_correlated"):
+        opf.fit(cap, masking="smith")
+
+
+def _material_file(folder, values):
+    path = folder / "truth.json"
+    opf.Material(values).save(path)
+    return str(path)
+
+
 def test_glossy_gold_from_the_independent_renderer(tmp_path):
     """tests/data/captures/gold: Adobe's openpbr-bsdf render of a gold sphere at roughness 0.02 (96x96, 12
     lights).  Its highlights are a few pixels; elsewhere the values are ~0 and a spurious grazing lobe of ours

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from openpbr_fit._lobes.albedo import dielectric_ms_compensation
 from openpbr_fit._lobes.diffuse import eon_albedo
 from openpbr_fit._lobes.fresnel import fresnel_dielectric, metal_fresnel
 from openpbr_fit._lobes.microfacet import alpha_from_roughness, ggx_reflection
@@ -361,6 +362,34 @@ def test_rough_dielectric_energy(sphere_grid, eta):
                 below_critical = eta > 1 or math.sin(theta_o) < eta
                 if roughness == 0.3:
                     assert (trans > 0.3) if below_critical else (trans < 0.1)
+
+
+@pytest.mark.parametrize("height_correlated", [False, True], ids=["separable", "height_correlated"])
+def test_rough_dielectric_with_its_compensation_conserves_energy(sphere_grid, height_correlated):
+    """White furnace of a clear rough interface seen from either side: reflection + transmission + the
+    compensation lobe of albedo.dielectric_ms_compensation integrate to 1 (+- 1 %) with either masking form,
+    so the tables of each form match its lobes (the other form's tables miss by up to 2 % here)."""
+    up, w = sphere_grid
+    hc = height_correlated
+    with jax.enable_x64(True):
+        upj, down, wj = jnp.asarray(up), jnp.asarray(mirror_z(up)), jnp.asarray(w)
+
+        @jax.jit
+        def total(theta_o, eta, a):
+            wo = jnp.broadcast_to(jnp.stack([jnp.sin(theta_o), 0.0 * theta_o, jnp.cos(theta_o)]), up.shape)
+            v_r, cd = ggx_reflection(wo, upj, a, a, hc)
+            refl = jnp.sum(v_r * fresnel_dielectric(cd, eta) * wj)
+            trans = jnp.sum(rough_dielectric_transmission(wo, down, a, a, eta, hc) * wj)
+            ms = jnp.sum((dielectric_ms_compensation(wo, upj, a, eta, hc)
+                          + dielectric_ms_compensation(wo, down, a, eta, hc)) * wj)
+            return jnp.stack([refl, trans, ms])
+
+        for eta in (1.5, 1.0 / 1.5):
+            for roughness in (0.4, 0.8):
+                a = float(alpha_from_roughness(roughness)[0])
+                for theta_o in (0.2, 0.9):
+                    parts = np.asarray(total(theta_o, eta, a))
+                    assert abs(parts.sum() - 1.0) <= 0.01, (eta, roughness, theta_o, parts)
 
 
 def test_rough_transmission_against_adobe_reference():

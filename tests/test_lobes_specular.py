@@ -171,17 +171,37 @@ def test_f82_tint():
 # ------------------------------------------------------------------------------------------------ tables
 
 
-def test_lut_against_fresh_integration():
+MASKINGS = [False, True]
+MASKING_IDS = ["separable", "height_correlated"]
+
+
+@pytest.mark.parametrize("hc", MASKINGS, ids=MASKING_IDS)
+def test_lut_against_fresh_integration(hc):
+    masking = M.MASKINGS[int(hc)]
     u1, u2 = T._samples(48, 7)
     mu = np.array([0.9, 0.45, 0.12, 0.5, 0.3])  # (eta < 1: away from the critical angle, where E_R steps)
     r = np.array([0.3, 0.55, 0.8, 0.15, 0.95])
     alpha = M.ALPHA_MIN + r**2
     eta = np.array([1.5, 2.2, 1.33, 1 / 1.4, 1 / 1.2])
-    e1, _ = T._albedos(mu, alpha, None, u1, u2)
-    er, et = T._albedos(mu, alpha, eta, u1, u2)
-    np.testing.assert_allclose(np.asarray(A.ggx_albedo(mu, alpha)), e1, atol=2e-3)
-    np.testing.assert_allclose(np.asarray(A.dielectric_albedo(mu, alpha, eta)), er, atol=3e-3)
-    np.testing.assert_allclose(np.asarray(A.dielectric_transmission_albedo(mu, alpha, eta)), et, atol=4e-3)
+    e1, _ = T._albedos(mu, alpha, None, u1, u2, masking)
+    er, et = T._albedos(mu, alpha, eta, u1, u2, masking)
+    np.testing.assert_allclose(np.asarray(A.ggx_albedo(mu, alpha, hc)), e1, atol=2e-3)
+    np.testing.assert_allclose(np.asarray(A.dielectric_albedo(mu, alpha, eta, hc)), er, atol=3e-3)
+    np.testing.assert_allclose(np.asarray(A.dielectric_transmission_albedo(mu, alpha, eta, hc)), et, atol=4e-3)
+
+
+def test_masking_forms_have_their_own_tables():
+    """The height-correlated G2 >= the separable one, so its albedos are higher (most at grazing views of rough
+    lobes), equal at normal incidence with F = 1 (Lambda(wo) = 0 there), and the tables tell the two apart."""
+    mu = np.array([0.05, 0.2, 0.5, 1.0])
+    a = 0.7
+    sep = np.asarray(A.ggx_albedo(mu, a, False))
+    cor = np.asarray(A.ggx_albedo(mu, a, True))
+    assert np.all(cor[:3] > sep[:3] + 5e-3), (sep, cor)
+    assert abs(cor[3] - sep[3]) < 2e-4
+    d_sep = np.asarray(A.dielectric_albedo(mu, a, 1.5, False))
+    d_cor = np.asarray(A.dielectric_albedo(mu, a, 1.5, True))
+    assert np.all(d_cor[:2] > d_sep[:2]), (d_sep, d_cor)
 
 
 def test_metal_energy_loss_at_low_roughness_against_a_one_dimensional_integral():
@@ -203,24 +223,27 @@ def test_metal_energy_loss_at_low_roughness_against_a_one_dimensional_integral()
         np.testing.assert_allclose(float(A.ggx_energy_complement(1.0, a)), loss, rtol=0.03, err_msg=f"r={r}")
 
 
-def test_lut_against_brute_force_lobe():
-    """Table vs direct quadrature of ggx_reflection * Fresnel over wi."""
+@pytest.mark.parametrize("hc", MASKINGS, ids=MASKING_IDS)
+def test_lut_against_brute_force_lobe(hc):
+    """Table vs direct quadrature of ggx_reflection * Fresnel over wi (the lobe of the same masking form)."""
     wl, dw = _sphere_grid(600, 300)
-    for mu0, r, eta in ((0.5, 0.5, 1.5), (0.85, 0.7, 1 / 1.3)):
+    for mu0, r, eta in ((0.5, 0.5, 1.5), (0.85, 0.7, 1 / 1.3), (0.15, 0.8, 1.5)):
         a = M.ALPHA_MIN + r * r
         wo = jnp.asarray([np.sqrt(1 - mu0**2), 0.0, mu0])
-        v, c = M.ggx_reflection(wo, wl, a, a)
+        v, c = M.ggx_reflection(wo, wl, a, a, hc)
         e = float(jnp.sum(v * F.fresnel_dielectric(c, eta) * dw))
-        assert abs(e - float(A.dielectric_albedo(mu0, a, eta))) < 3e-3
-        assert abs(float(jnp.sum(v * dw)) - float(A.ggx_albedo(mu0, a))) < 3e-3
+        assert abs(e - float(A.dielectric_albedo(mu0, a, eta, hc))) < 3e-3
+        assert abs(float(jnp.sum(v * dw)) - float(A.ggx_albedo(mu0, a, hc))) < 3e-3
 
 
-def test_white_furnace_metal():
-    """White metal (F0 = 1): single scattering + compensation lobe reflects 1 +- 1 %.
+@pytest.mark.parametrize("hc", MASKINGS, ids=MASKING_IDS)
+def test_white_furnace_metal(hc):
+    """White metal (F0 = 1): single scattering + compensation lobe reflects 1 +- 1 %, with either masking form.
 
     The single-scattering albedo is integrated over wi by VNDF importance sampling (fresh seed, independent of
     the tables), the smooth compensation lobe by midpoint quadrature over wi.
     """
+    masking = M.MASKINGS[int(hc)]
     u1, u2 = T._samples(64, 11)
     wl, dw = _sphere_grid(200, 64)
     f_white = jnp.ones(3)
@@ -229,14 +252,14 @@ def test_white_furnace_metal():
         for theta in (0.0, 30.0, 60.0, 80.0):
             t = np.radians(theta)
             wo = jnp.asarray([np.sin(t), 0.0, np.cos(t)])
-            e_ss, _ = T._albedos(np.array([np.cos(t)]), np.array([float(at)]), None, u1, u2)
-            e_ms = float(jnp.sum(A.ggx_ms_compensation(wo, wl, at, f_white)[:, 0] * dw))
+            e_ss, _ = T._albedos(np.array([np.cos(t)]), np.array([float(at)]), None, u1, u2, masking)
+            e_ms = float(jnp.sum(A.ggx_ms_compensation(wo, wl, at, f_white, hc)[:, 0] * dw))
             assert abs(e_ss[0] + e_ms - 1.0) < 1e-2, (r, theta, e_ss, e_ms)
     # and the full lobe by brute-force quadrature where the peak is wide enough for the grid
     wl, dw = _sphere_grid(400, 160)
     at, ab = M.alpha_from_roughness(0.8, 0.0)
     wo = jnp.asarray([np.sin(0.7), 0.0, np.cos(0.7)])
-    e = float(jnp.sum(A.metal_reflection(wo, wl, at, ab, f_white, f_white, 1.0)[:, 0] * dw))
+    e = float(jnp.sum(A.metal_reflection(wo, wl, at, ab, f_white, f_white, 1.0, height_correlated=hc)[:, 0] * dw))
     assert abs(e - 1.0) < 1e-2
 
 

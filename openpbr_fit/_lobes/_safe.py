@@ -271,3 +271,17 @@ def jvp_by_partials(arg_kinds: str, out_kinds: str = "s"):
         return wrapped
 
     return deco
+
+
+def jvp_by_partials_per_flag(arg_kinds: str, out_kinds: str, fun):
+    """{flag: ``fun(*arrays, flag)`` wrapped with :func:`jvp_by_partials`} for flag in (False, True).
+
+    For a lobe with one static Python option (e.g. the masking form): the option is bound before wrapping, as
+    jvp_by_partials takes arrays only.
+    """
+    def bind(flag):
+        def bound(*arrays):
+            return fun(*arrays, flag)
+        bound.__name__ = getattr(fun, "__name__", "bound")
+        return jvp_by_partials(arg_kinds, out_kinds)(bound)
+    return {flag: bind(flag) for flag in (False, True)}

@@ -1,7 +1,10 @@
 """LUT-backed microfacet albedos and the multiple-scattering energy compensation (differentiable).
 
 Tables: ``data/ggx_albedo.npz`` and ``data/dielectric_albedo.npz``, made by ``python -m openpbr_fit._lobes.tables``
-(our own VNDF-sampled integrals of the lobes in microfacet.py, separable Smith G2).  Lookups are piecewise
+(our own integrals of the lobes in microfacet.py, separable Smith G2), and their ``*_height_correlated.npz`` twins
+for lobes with the height-correlated G2: every function here takes ``height_correlated`` (a static Python flag,
+default False), which must match the lobes' own (``microfacet.ggx_reflection(..., height_correlated)``) for the
+energy balance to hold.  Lookups are piecewise
 (bi/tri)linear in jnp: values and jacfwd/grad are finite everywhere; outside the grid the coordinates are clamped
 (derivative 0 there).  Roughness coordinate r = sqrt(alpha); alpha is the effective isotropic alpha
 (``microfacet.isotropic_alpha(alpha_t, alpha_b)`` = roughness^2 for the OpenPBR mapping).
@@ -36,9 +39,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._safe import jvp_by_partials, materialise, safe_sqrt
+from ._safe import jvp_by_partials_per_flag, materialise, safe_sqrt
 from .fresnel import metal_average_fresnel, metal_fresnel
 from .microfacet import ggx_reflection, isotropic_alpha
+from .tables import table_file
 
 __all__ = [
     "ggx_albedo",
@@ -61,9 +65,14 @@ _EC_AVG_FLOOR = 1e-7
 _UNORM = 65535.0
 
 
+def _masking(height_correlated: bool) -> str:
+    return "height_correlated" if height_correlated else "separable"
+
+
 @functools.lru_cache(maxsize=None)
-def _load(name: str) -> dict[str, np.ndarray]:
-    ref = importlib.resources.files(__package__).joinpath("data", name)
+def _load(stem: str, height_correlated: bool = False) -> dict[str, np.ndarray]:
+    """The table file ``stem`` (``ggx_albedo`` / ``dielectric_albedo``) of one masking form, decoded."""
+    ref = importlib.resources.files(__package__).joinpath("data", table_file(stem, _masking(height_correlated)))
     with ref.open("rb") as fh, np.load(fh) as z:
         out = {}
         for k in z.files:
@@ -164,31 +173,31 @@ def _r_of_alpha(alpha):
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def ggx_albedo(mu, alpha):
-    """Directional albedo E(mu) of GGX reflection with F = 1 (separable Smith), alpha = isotropic alpha."""
-    return 1.0 - ggx_energy_complement(mu, alpha)
+def ggx_albedo(mu, alpha, height_correlated: bool = False):
+    """Directional albedo E(mu) of GGX reflection with F = 1, alpha = isotropic alpha."""
+    return 1.0 - ggx_energy_complement(mu, alpha, height_correlated)
 
 
-def ggx_energy_complement(mu, alpha):
+def ggx_energy_complement(mu, alpha, height_correlated: bool = False):
     """1 - ggx_albedo(mu, alpha), interpolated from the stored complement (precise where it is small)."""
     dt = _dtype(mu, alpha)
-    z = _load("ggx_albedo.npz")
+    z = _load("ggx_albedo", height_correlated)
     n_r, n_mu = z["Ec"].shape
     mu = jnp.abs(jnp.asarray(mu, dt))
     c_r = materialise(_uniform(_r_of_alpha(jnp.asarray(alpha, dt)), n_r))  # once, not per gathered corner
     return _bilinear(z["Ec"], c_r, _uniform(mu, n_mu), dt)
 
 
-def ggx_average_albedo(alpha):
+def ggx_average_albedo(alpha, height_correlated: bool = False):
     """E_avg = 2 int_0^1 E(mu) mu dmu of GGX reflection with F = 1."""
-    return 1.0 - ggx_average_energy_complement(alpha)
+    return 1.0 - ggx_average_energy_complement(alpha, height_correlated)
 
 
-def ggx_average_energy_complement(alpha):
+def ggx_average_energy_complement(alpha, height_correlated: bool = False):
     """1 - ggx_average_albedo(alpha)."""
     alpha = jnp.asarray(alpha)
     dt = _dtype(alpha)
-    z = _load("ggx_albedo.npz")
+    z = _load("ggx_albedo", height_correlated)
     return _linear(z["Ec_avg"], _uniform(_r_of_alpha(alpha.astype(dt)), z["Ec_avg"].shape[0]), dt)
 
 
@@ -197,8 +206,8 @@ def ggx_average_energy_complement(alpha):
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def _dielectric_coords(alpha, eta, dt):
-    z = _load("dielectric_albedo.npz")
+def _dielectric_coords(alpha, eta, dt, hc):
+    z = _load("dielectric_albedo", hc)
     n_x, n_r = z["E_R_avg_outside"].shape
     eta = jnp.asarray(eta, dt)
     outside = eta >= 1.0
@@ -213,24 +222,24 @@ def _dielectric_coords(alpha, eta, dt):
 _SIDES: dict = {}
 
 
-def _sides(kind: str) -> np.ndarray:
+def _sides(kind: str, hc: bool) -> np.ndarray:
     """The outside and inside tables of ``kind`` stacked, (2, n, n_r, n_mu) (one array, made once)."""
-    t = _SIDES.get(kind)
+    t = _SIDES.get((kind, hc))
     if t is None:
-        z = _load("dielectric_albedo.npz")
-        t = _SIDES[kind] = np.stack([z[f"{kind}_outside"], z[f"{kind}_inside"]])
+        z = _load("dielectric_albedo", hc)
+        t = _SIDES[(kind, hc)] = np.stack([z[f"{kind}_outside"], z[f"{kind}_inside"]])
     return t
 
 
-def _dielectric_3d(kind: str, mu, alpha, eta):
+def _dielectric_3d(kind: str, mu, alpha, eta, hc: bool):
     """Trilinear lookup in the outside (eta >= 1) or inside table: ONE gather from the two stacked tables.
 
     The side is chosen per element on the coordinates (index, weight and table offset), so the value is the
     selected table's interpolation exactly, without evaluating both.
     """
     dt = _dtype(mu, alpha, eta)
-    z, outside, c_x, c_q, c_r = _dielectric_coords(alpha, eta, dt)
-    tab = _sides(kind)
+    z, outside, c_x, c_q, c_r = _dielectric_coords(alpha, eta, dt, hc)
+    tab = _sides(kind, hc)
     c_mu = _uniform(jnp.abs(jnp.asarray(mu, dt)), tab.shape[3])
     c_side = (jnp.where(outside, c_x[0], c_q[0]), jnp.where(outside, c_x[1], c_q[1]))
     offset = jnp.where(outside, 0, int(np.prod(tab.shape[1:]))).astype(jnp.int32)
@@ -239,37 +248,43 @@ def _dielectric_3d(kind: str, mu, alpha, eta):
     return _corners(tab, (c_side, c_r, c_mu), dt, offset)
 
 
-def _dielectric_2d(kind: str, alpha, eta):
+def _dielectric_2d(kind: str, alpha, eta, hc: bool):
     dt = _dtype(alpha, eta)
-    z, outside, c_x, c_q, c_r = _dielectric_coords(alpha, eta, dt)
+    z, outside, c_x, c_q, c_r = _dielectric_coords(alpha, eta, dt, hc)
     v_out = _bilinear(z[f"{kind}_avg_outside"], c_x, c_r, dt)
     v_in = _bilinear(z[f"{kind}_avg_inside"], c_q, c_r, dt)
     return jnp.where(outside, v_out, v_in)
 
 
-@jvp_by_partials("sss")
-def dielectric_albedo(mu, alpha, eta):
+def _dielectric_reflection_albedo(mu, alpha, eta, hc):
+    return _dielectric_3d("E_R", mu, alpha, eta, hc)
+
+
+_DIELECTRIC_ALBEDO = jvp_by_partials_per_flag("sss", "s", _dielectric_reflection_albedo)
+
+
+def dielectric_albedo(mu, alpha, eta, height_correlated: bool = False):
     """E_R(mu): directional albedo of GGX reflection with exact dielectric Fresnel F(wo.h, eta).
 
     eta = n_t / n_i > 0 (eta < 1: seen from the denser side, with total internal reflection); any eta is covered
     (eta -> inf or 0 tends to ggx_albedo).  This is E[f_R] of the spec's albedo scaling.
     """
-    return _dielectric_3d("E_R", mu, alpha, eta)
+    return _DIELECTRIC_ALBEDO[bool(height_correlated)](mu, alpha, eta)
 
 
-def dielectric_average_albedo(alpha, eta):
+def dielectric_average_albedo(alpha, eta, height_correlated: bool = False):
     """2 int_0^1 dielectric_albedo(mu) mu dmu."""
-    return _dielectric_2d("E_R", alpha, eta)
+    return _dielectric_2d("E_R", alpha, eta, bool(height_correlated))
 
 
-def dielectric_transmission_albedo(mu, alpha, eta):
-    """E_T(mu): view-side albedo of ggx_transmission(adjoint=True) * (1 - F), i.e. E_vndf[(1 - F) G1(wt)]."""
-    return _dielectric_3d("E_T", mu, alpha, eta)
+def dielectric_transmission_albedo(mu, alpha, eta, height_correlated: bool = False):
+    """E_T(mu): view-side albedo of ggx_transmission(adjoint=True) * (1 - F), i.e. E_vndf[(1 - F) G2 / G1(wo)]."""
+    return _dielectric_3d("E_T", mu, alpha, eta, bool(height_correlated))
 
 
-def dielectric_average_transmission_albedo(alpha, eta):
+def dielectric_average_transmission_albedo(alpha, eta, height_correlated: bool = False):
     """2 int_0^1 dielectric_transmission_albedo(mu) mu dmu."""
-    return _dielectric_2d("E_T", alpha, eta)
+    return _dielectric_2d("E_T", alpha, eta, bool(height_correlated))
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -283,15 +298,15 @@ def _kc_value(ec_o, ec_i, ec_avg, mu_i):
     return jnp.where(mu_i > 0.0, jnp.minimum(t, 1.0), 0.0) * _INV_PI
 
 
-def ggx_energy_compensation(mu_o, mu_i, alpha):
+def ggx_energy_compensation(mu_o, mu_i, alpha, height_correlated: bool = False):
     """Kulla-Conty compensation value (f_ms |cos_i|) for GGX with F = 1:
 
     min((1 - E(mu_o)) (1 - E(mu_i)) / (1 - E_avg), 1/mu_i) mu_i / pi; 0 unless mu_o > 0 and mu_i > 0.
     Its integral over wi is 1 - E(mu_o) (up to Adobe's clamp, which only acts at grazing mu_i for low roughness).
     """
-    ec_o = ggx_energy_complement(mu_o, alpha)
-    ec_i = ggx_energy_complement(mu_i, alpha)
-    ec_avg = ggx_average_energy_complement(alpha)
+    ec_o = ggx_energy_complement(mu_o, alpha, height_correlated)
+    ec_i = ggx_energy_complement(mu_i, alpha, height_correlated)
+    ec_avg = ggx_average_energy_complement(alpha, height_correlated)
     mu_i = jnp.asarray(mu_i)
     fade = ms_fade(_r_of_alpha(jnp.asarray(alpha)))
     return jnp.where(jnp.asarray(mu_o) > 0.0, fade * _kc_value(ec_o, ec_i, ec_avg, mu_i), 0.0)
@@ -316,48 +331,54 @@ def ms_fade(roughness):
     return t * t * (3.0 - 2.0 * t)
 
 
-@jvp_by_partials("nnsc", "c")
-def ggx_ms_compensation(wo, wi, alpha, f_avg_rgb):
+def _ggx_ms_compensation(wo, wi, alpha, f_avg_rgb, hc):
+    c = ggx_energy_compensation(wo[..., 2], wi[..., 2], alpha, hc)
+    return (f_avg_rgb * f_avg_rgb) * c[..., None]
+
+
+_GGX_MS_COMPENSATION = jvp_by_partials_per_flag("nnsc", "c", _ggx_ms_compensation)
+
+
+def ggx_ms_compensation(wo, wi, alpha, f_avg_rgb, height_correlated: bool = False):
     """Multiple-scattering compensation of a microfacet reflection lobe: RGB value (..., 3).
 
     = f_avg_rgb^2 * ggx_energy_compensation(wo_z, wi_z, alpha) (Adobe's metal scale; Kulla-Conty's exact coloured
     factor F_avg^2 E_avg / (1 - F_avg (1 - E_avg)) is *not* used, to agree with the reference).  alpha is the
     isotropic alpha.  White (f_avg = 1) lobes conserve energy: E + E_ms = 1.
     """
-    c = ggx_energy_compensation(wo[..., 2], wi[..., 2], alpha)
-    return (f_avg_rgb * f_avg_rgb) * c[..., None]
+    return _GGX_MS_COMPENSATION[bool(height_correlated)](wo, wi, alpha, f_avg_rgb)
 
 
-def metal_reflection(wo, wi, alpha_t, alpha_b, f0_rgb, specular_color, specular_weight, multiple_scattering=True):
+def metal_reflection(wo, wi, alpha_t, alpha_b, f0_rgb, specular_color, specular_weight, multiple_scattering=True,
+                     height_correlated: bool = False):
     """Complete OpenPBR metal lobe value (..., 3): F82-tint GGX single scattering + compensation lobe.
 
     value = specular_weight * [ F82(cos_d) D G2 / (4 wo_z) + F_avg^2 f_ms(wo, wi, alpha_iso) ],
     f0_rgb = base_weight * base_color; the aggregate multiplies by base_metalness.
     """
-    ss, cos_d = ggx_reflection(wo, wi, alpha_t, alpha_b)
+    ss, cos_d = ggx_reflection(wo, wi, alpha_t, alpha_b, height_correlated)
     f = metal_fresnel(cos_d, f0_rgb, specular_color, specular_weight)
     value = f * ss[..., None]
     if multiple_scattering:
         f_avg = metal_average_fresnel(f0_rgb, specular_color)
         w = jnp.asarray(specular_weight)[..., None]
-        value = value + w * ggx_ms_compensation(wo, wi, isotropic_alpha(alpha_t, alpha_b), f_avg)
+        value = value + w * ggx_ms_compensation(wo, wi, isotropic_alpha(alpha_t, alpha_b), f_avg, height_correlated)
     return value
 
 
-def dielectric_diffuse_compensation(mu_o, mu_i, alpha, eta):
+def dielectric_diffuse_compensation(mu_o, mu_i, alpha, eta, height_correlated: bool = False):
     """Albedo-scaling factor of a diffuse lobe under a GGX dielectric interface (Adobe's form, reciprocal):
 
     (1 - E_R(mu_o)) (1 - E_R(mu_i)) / (1 - E_R_avg), E_R = dielectric_albedo (eta: specular_weight-modulated
     relative IOR).  Multiply the diffuse value by it.  Mean over the cosine-weighted hemisphere is 1 - E_R(mu_o).
     """
-    ec_o = 1.0 - dielectric_albedo(mu_o, alpha, eta)
-    ec_i = 1.0 - dielectric_albedo(mu_i, alpha, eta)
-    ec_avg = jnp.maximum(1.0 - dielectric_average_albedo(alpha, eta), _EC_AVG_FLOOR)
+    ec_o = 1.0 - dielectric_albedo(mu_o, alpha, eta, height_correlated)
+    ec_i = 1.0 - dielectric_albedo(mu_i, alpha, eta, height_correlated)
+    ec_avg = jnp.maximum(1.0 - dielectric_average_albedo(alpha, eta, height_correlated), _EC_AVG_FLOOR)
     return ec_o * ec_i / ec_avg
 
 
-@jvp_by_partials("nnss")
-def dielectric_ms_compensation(wo, wi, alpha, eta):
+def dielectric_ms_compensation(wo, wi, alpha, eta, height_correlated: bool = False):
     """Compensation lobe (scalar value f_ms |cos_i|) of a rough transmissive dielectric interface, wo_z > 0.
 
     Ec(mu; eta) = 1 - E_R - E_T.  Reflection (wi_z > 0):  ratio Ec(mu_o; eta) Ec(mu_i; eta) / Ec_avg(eta) mu_i/pi;
@@ -366,22 +387,29 @@ def dielectric_ms_compensation(wo, wi, alpha, eta):
     Adobe's DielectricMicrofacetMultipleScatteringLobe.  (Adobe tabulates its reflection ratio; our definition of
     the ratio is an assumption.)  eta = n_inside / n_outside for the viewer's side.
     """
+    return _DIELECTRIC_MS_COMPENSATION[bool(height_correlated)](wo, wi, alpha, eta)
+
+
+def _dielectric_ms_compensation(wo, wi, alpha, eta, hc):
     mu_o = wo[..., 2]
     mu_i = wi[..., 2]
     eta = jnp.asarray(eta)
     inv_eta = 1.0 / eta
 
     def ec(mu, e):
-        return 1.0 - dielectric_albedo(mu, alpha, e) - dielectric_transmission_albedo(mu, alpha, e)
+        return 1.0 - dielectric_albedo(mu, alpha, e, hc) - dielectric_transmission_albedo(mu, alpha, e, hc)
 
     def ec_avg(e):
-        return 1.0 - dielectric_average_albedo(alpha, e) - dielectric_average_transmission_albedo(alpha, e)
+        return 1.0 - dielectric_average_albedo(alpha, e, hc) - dielectric_average_transmission_albedo(alpha, e, hc)
 
-    er = dielectric_average_albedo(alpha, eta)
-    et = dielectric_average_transmission_albedo(alpha, eta)
+    er = dielectric_average_albedo(alpha, eta, hc)
+    et = dielectric_average_transmission_albedo(alpha, eta, hc)
     ratio = er / jnp.maximum(er + et, _EC_AVG_FLOOR)
     a_mu = jnp.abs(mu_i)
     ec_o = jnp.clip(ec(mu_o, eta), 0.0, 1.0)
     refl = ratio * _kc_value(ec_o, jnp.clip(ec(a_mu, eta), 0.0, 1.0), ec_avg(eta), a_mu)
     trans = (1.0 - ratio) * _kc_value(ec_o, jnp.clip(ec(a_mu, inv_eta), 0.0, 1.0), ec_avg(inv_eta), a_mu)
     return jnp.where(mu_o > 0.0, jnp.where(mu_i > 0.0, refl, jnp.where(mu_i < 0.0, trans, 0.0)), 0.0)
+
+
+_DIELECTRIC_MS_COMPENSATION = jvp_by_partials_per_flag("nnss", "s", _dielectric_ms_compensation)

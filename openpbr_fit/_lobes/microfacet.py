@@ -15,10 +15,12 @@ Adobe's openpbr-bsdf reaches with its roughness clamp at 1e-3.  It changes alpha
 >= 0.05, keeps roughness 0 and anisotropy 1 finite (peak D = 1/(pi 1e-12) ~ 3e11, finite in float32), and has a
 smooth derivative (d alpha / d r = 0 at r = 0).
 
-Masking: the lobes use the separable Smith G2 = G1(wo) G1(wi) by default (``HEIGHT_CORRELATED = False``), the
-form Adobe's openpbr-bsdf uses (it matches the reference data to ~2e-5; experiments/reference_compare.py measures
-the height-correlated alternative); ``smith_g2`` is the height-correlated form of the API and can be selected per
-call.
+Masking (``MASKINGS``): every lobe takes a static ``height_correlated`` flag.  The default (False) is the separable
+Smith G2 = G1(wo) G1(wi), the form Adobe's openpbr-bsdf uses (it matches the reference data to ~2e-5); True is the
+height-correlated G2 = 1 / (1 + Lambda(wo) + Lambda(wi)) (Heitz 2014, eq. 99; ``smith_g2``), more accurate for a
+Smith microsurface, which the BTDF uses in the same form (as pbrt-v4 does).  The OpenPBR specification leaves the
+choice open.  The albedo tables of albedo.py exist for both forms; the aggregate BSDF selects one per
+evaluation (``Structure.height_correlated``, the ``masking`` option of the public API).
 
 Numerics: the masking terms are written in the cancellation-free form
 
@@ -33,7 +35,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._safe import dot, jvp_by_partials, safe_div
+from ._safe import dot, jvp_by_partials_per_flag, safe_div
 
 __all__ = [
     "ALPHA_MIN",
@@ -43,14 +45,14 @@ __all__ = [
     "smith_g1",
     "smith_g2",
     "smith_g2_separable",
-    "HEIGHT_CORRELATED",
+    "MASKINGS",
     "ggx_reflection",
     "ggx_transmission",
     "isotropic_alpha",
 ]
 
-#: Default masking-shadowing form of the lobes (False: separable G1 G1, as Adobe's openpbr-bsdf).
-HEIGHT_CORRELATED = False
+#: The masking-shadowing forms of the lobes, by name; the first is the default (``height_correlated=False``).
+MASKINGS = ("separable", "height_correlated")
 
 #: Smooth additive floor of the GGX alphas (Adobe: roughness >= 1e-3, i.e. alpha >= 1e-6).
 ALPHA_MIN = 1e-6
@@ -179,14 +181,11 @@ def _ggx_reflection_value(wo, wi, h, alpha_t, alpha_b, height_correlated):
     return jnp.where(valid, value, 0.0)
 
 
-# Derivatives with respect to the alphas from per-input partials (see _safe.jvp_by_partials).
-_ggx_reflection_separable = jvp_by_partials("nnnss")(
-    lambda wo, wi, h, alpha_t, alpha_b: _ggx_reflection_value(wo, wi, h, alpha_t, alpha_b, False))
-_ggx_reflection_correlated = jvp_by_partials("nnnss")(
-    lambda wo, wi, h, alpha_t, alpha_b: _ggx_reflection_value(wo, wi, h, alpha_t, alpha_b, True))
+# Derivatives with respect to the alphas from per-input partials (see _safe.jvp_by_partials), one per masking form.
+_GGX_REFLECTION = jvp_by_partials_per_flag("nnnss", "s", _ggx_reflection_value)
 
 
-def ggx_reflection(wo, wi, alpha_t, alpha_b, height_correlated: bool = HEIGHT_CORRELATED):
+def ggx_reflection(wo, wi, alpha_t, alpha_b, height_correlated: bool = False):
     """GGX reflection without Fresnel: value = D(h) G2(wo, wi) / (4 |wo_z|) (= f |cos theta_i| with F = 1).
 
     G2 is the separable G1(wo) G1(wi) by default (as Adobe's reference, and as the albedo tables of albedo.py
@@ -194,14 +193,14 @@ def ggx_reflection(wo, wi, alpha_t, alpha_b, height_correlated: bool = HEIGHT_CO
     Returns (value, cos_d) with h = normalize(wo + wi) and cos_d = dot(wi, h) clipped to [0, 1] (the angle to
     use in the Fresnel factor).  value = 0 if wo_z <= 0 or wi_z <= 0.
     """
-    lobe = _ggx_reflection_correlated if height_correlated else _ggx_reflection_separable
+    lobe = _GGX_REFLECTION[bool(height_correlated)]
     h, _ = _reflection_half_vector(wo, wi)
     value = lobe(wo, wi, h, alpha_t, alpha_b)
     cos_d = jnp.clip(dot(wi, h), 0.0, 1.0)
     return value, cos_d
 
 
-def ggx_transmission(wo, wi, alpha_t, alpha_b, eta, height_correlated: bool = HEIGHT_CORRELATED,
+def ggx_transmission(wo, wi, alpha_t, alpha_b, eta, height_correlated: bool = False,
                      adjoint: bool = True):
     """Walter et al. 2007 GGX BTDF times |wi_z|, without the Fresnel factor (1 - F).
 

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._safe import jvp_by_partials, safe_sqrt
+from ._safe import jvp_by_partials_per_flag, safe_sqrt
 from .diffuse import eon_diffuse
 from .fresnel import fresnel_dielectric
 from .microfacet import ggx_reflection, ggx_transmission
@@ -101,8 +101,15 @@ def dispersion_iors(ior, dispersion_scale, abbe_number):
     return cauchy_ior(ior, scale, abbe, lam)
 
 
-@jvp_by_partials("nnsss")
-def rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta):
+def _rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta, height_correlated):
+    value, cos_d = ggx_transmission(wo, wi, alpha_t, alpha_b, eta, height_correlated)
+    return value * (1.0 - fresnel_dielectric(cos_d, eta))
+
+
+_ROUGH_TRANSMISSION = jvp_by_partials_per_flag("nnsss", "s", _rough_dielectric_transmission)
+
+
+def rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta, height_correlated: bool = False):
     """Rough dielectric transmission value (Walter et al. 2007, GGX), with its Fresnel factor.
 
     wo: (..., 3), wo_z > 0 (viewer side); wi: (..., 3), wi_z < 0 (otherwise 0); eta = n(wi side) / n(wo side)
@@ -114,17 +121,18 @@ def rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta):
 
     This convention matches the reference values of Adobe's openpbr-bsdf (the refraction lobe of its subsurface
     materials agrees to ~0.1-1 %, the rest being its multiple-scattering lobe; see
-    ``tests/test_lobes_film_transmission.py``).
+    ``tests/test_lobes_film_transmission.py``).  ``height_correlated``: the masking form (static), as in
+    ``microfacet.ggx_transmission``.
     """
-    value, cos_d = ggx_transmission(wo, wi, alpha_t, alpha_b, eta)
-    return value * (1.0 - fresnel_dielectric(cos_d, eta))
+    return _ROUGH_TRANSMISSION[bool(height_correlated)](wo, wi, alpha_t, alpha_b, eta)
 
 
-def rough_dielectric_transmission_rgb(wo, wi, alpha_t, alpha_b, eta_rgb):
+def rough_dielectric_transmission_rgb(wo, wi, alpha_t, alpha_b, eta_rgb, height_correlated: bool = False):
     """``rough_dielectric_transmission`` per colour channel: eta_rgb (..., 3) -> value (..., 3)."""
     eta_rgb = jnp.asarray(eta_rgb)
     return jnp.stack(
-        [rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta_rgb[..., c]) for c in range(3)], axis=-1
+        [rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta_rgb[..., c], height_correlated)
+         for c in range(3)], axis=-1
     )
 
 
@@ -167,7 +175,7 @@ def mirror_z(w):
     return w * jnp.asarray([1.0, 1.0, -1.0], dtype=jnp.result_type(w))
 
 
-def thin_walled_specular_transmission(wo, wi, alpha_t, alpha_b):
+def thin_walled_specular_transmission(wo, wi, alpha_t, alpha_b, height_correlated: bool = False):
     """Unrefracted rough transmission of a thin-walled sheet, without its albedo: value (...).
 
     The spec ("Thin-walled mode") roughens the un-deflected refracted lobe (Kulla & Conty 2017); as in Adobe's
@@ -176,7 +184,7 @@ def thin_walled_specular_transmission(wo, wi, alpha_t, alpha_b):
     the sheet's transmission albedo, e.g. weight * thin_walled_transmittance(wo_z, eta, transmission_color).
     No IOR-dependent narrowing of the lobe is applied (Adobe has none either).
     """
-    value, _ = ggx_reflection(wo, mirror_z(wi), alpha_t, alpha_b)
+    value, _ = ggx_reflection(wo, mirror_z(wi), alpha_t, alpha_b, height_correlated)
     return jnp.where(wi[..., 2] < 0.0, value, 0.0)
 
 
