@@ -2,7 +2,8 @@
 
     python experiments/bench_bsdf.py [--n 100000] [--quick] [--out DIR] [--only STRUCTURE ...] [--dtype DTYPE]
 
-For each structure (diffuse-only, plastic, metal, coated, fuzzy, thin-film, full opaque) and dtype
+For each structure (diffuse-only, plastic, metal, coated, fuzzy, thin-film, full opaque, and the full opaque
+model with the height-correlated masking form) and dtype
 (float32, float64): samples/s of evaluate_bsdf (jit, N direction pairs), samples/s of the dense
 forward-mode Jacobian with respect to every free float/colour parameter of that structure, and the
 compile time of each, each structure and dtype in a fresh process (the rates are the fastest of ten timed evaluations and five timed Jacobians after the compiling
@@ -45,6 +46,9 @@ MATERIALS = {
                     "coat_weight": 0.5, "coat_roughness": 0.2, "coat_roughness_anisotropy": 0.2,
                     "fuzz_weight": 0.3, "thin_film_weight": 0.5, "emission_luminance": 1.0},
 }
+#: The full opaque model again with the other masking form (``masking="height_correlated"``).
+MATERIALS["full opaque, height-correlated"] = MATERIALS["full opaque"]
+MASKING = {"full opaque, height-correlated": "height_correlated"}
 
 
 def _directions(n, rng):
@@ -68,7 +72,7 @@ def _time(fn, *args, repeat=3):
 def bench(name, material, n, dtype):
     rng = np.random.default_rng(0)
     params = opf.Material(material).parameters
-    s = opf.structure_of(params)
+    s = opf.structure_of(params).with_masking(MASKING.get(name))
     part = opf.Partition.create(params)
     with jax.enable_x64(dtype == "float64"):
         jdt = jnp.float64 if dtype == "float64" else jnp.float32

@@ -140,7 +140,7 @@ TARGETS = {"iso_": (0.01, 0.05), "ex_ opaque": (0.03, 0.10), "rand_pub_": (0.03,
            "ex_ translucent/subsurface": (None, None)}
 
 
-def masking_ablation(path):
+def height_correlated_groups(path):
     """Per group (median, p95) with the model's other masking form, ``masking="height_correlated"`` (every
     microfacet lobe and the albedo tables behind its energy balance)."""
     per_group = compare(path, masking="height_correlated")[0]
@@ -193,7 +193,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     path = Path(args.npz) if args.npz else (SHARED if SHARED.exists() else LOCAL)
     res = compare(path, args.worst)
-    text = format_report(*res, worst=args.worst, masking=masking_ablation(path))
+    text = format_report(*res, worst=args.worst, masking=height_correlated_groups(path))
     print(text)
     out = ROOT / "experiments" / "results" / "reference_compare.md"
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -34,6 +34,9 @@ Choices (all inside what the specification allows):
   translucent 1).  Emission gets the one-way coat absorption but no darkening (the spec's L_e).
 * Thin-walled mode: the view is always taken from the top (wo and wi are mirrored through the surface
   when wo.z < 0), coat and fuzz act on the top side only.
+* Masking: the Smith masking-shadowing form of every microfacet lobe, and of the albedo tables behind the energy
+  balance, is a model option (``masking``, ``Structure.height_correlated``): separable G1(wo) G1(wi) by default,
+  or height-correlated; the specification leaves it open (see ``_lobes/microfacet.py``).
 * geometry_opacity scales the whole non-delta BSDF and the emission (the transparent delta lobe is not
   part of a BSDF evaluation at fixed directions).
 
@@ -46,7 +49,9 @@ through ``materialise`` / ``materialise_primal`` so that XLA does not recompute 
 
 Static specialisation: :class:`Structure` records which lobes are present.  It is decided on the host from
 concrete values by :func:`structure_of` and is a static (hashable) argument, so switched-off lobes are
-absent from the traced computation, e.g. ``jax.jit(evaluate_bsdf, static_argnames="structure")``.
+absent from the traced computation, e.g. ``jax.jit(evaluate_bsdf, static_argnames="structure")``; the masking
+form travels in it too (``structure.with_masking("height_correlated")``; a ``masking`` string argument would have
+to be static as well).
 """
 
 from __future__ import annotations
@@ -128,6 +133,11 @@ class Structure:
         if masking is None:
             return self
         return replace(self, height_correlated=masking_flag(masking))
+
+    def __post_init__(self):
+        if not isinstance(self.height_correlated, bool):  # a masking *name* here would silently mean True
+            raise TypeError(f"Structure.height_correlated must be a bool, got {self.height_correlated!r} "
+                            f"(use with_masking({self.height_correlated!r}) for a masking name)")
 
     def on(self) -> tuple:
         """Names of the flags that are set."""

@@ -134,12 +134,13 @@ def _cmd_render(args) -> int:
     return 0
 
 
-def _masking_option(p) -> None:
+def _masking_option(p, render: bool = False) -> None:
     from ._bsdf import MASKINGS
 
-    p.add_argument("--masking", default=MASKINGS[0], choices=MASKINGS,
-                   help="Smith masking-shadowing form of the microfacet lobes (default: %(default)s; use the "
-                        "form of the renderer the material is for)")
+    default = ("the form recorded in MATERIAL's fit section, else separable" if render else
+               "separable; use the form of the renderer the material is for")
+    p.add_argument("--masking", default=None if render else MASKINGS[0], choices=MASKINGS,
+                   help=f"Smith masking-shadowing form of the microfacet lobes (default: {default})")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -200,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, help="relative Gaussian noise level, e.g. 0.01 (default 0)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
     p.add_argument("--format", default="exr", choices=("exr", "png"), help="exr (float) or png (8-bit sRGB)")
-    _masking_option(p)
+    _masking_option(p, render=True)
     p.add_argument("--force", action="store_true", help="replace OUTPUT if it exists")
     p.set_defaults(func=_cmd_render)
     return parser

@@ -830,7 +830,9 @@ class FitResult:
     def __repr__(self) -> str:
         m = self.metrics
         lines = [
-            f"FitResult({self.candidate.label}, {'converged' if self.converged else 'NOT converged'}, "
+            f"FitResult({self.candidate.label}"
+            f"{'' if self.structure.masking == MASKINGS[0] else ', ' + self.structure.masking + ' masking'}, "
+            f"{'converged' if self.converged else 'NOT converged'}, "
             f"{self.iterations} iterations, {self.wall_time:.2f} s (compile {self.compile_time:.2f} s))",
             f"  relative RMSE {m['relative_rmse']:.3g}, RMSE {m['rmse']:.3g}, PSNR {m['psnr_db']:.1f} dB, "
             f"{self.samples_used} samples",

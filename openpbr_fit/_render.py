@@ -22,7 +22,7 @@ import os
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
 import jax
 import jax.numpy as jnp
@@ -44,17 +44,33 @@ def _material(material) -> Material:
     return Material(material)
 
 
-def render_capture(material, description, *, chunk: int = 65536, masking: str = MASKINGS[0]) -> Dict[str, Any]:
+def material_masking(material: Material, masking: Optional[str] = None) -> str:
+    """``masking`` if given (checked), else the form recorded in the material's ``fit`` section, else the default."""
+    if masking is None:
+        masking = (material.fit or {}).get("masking", MASKINGS[0])
+        where = "the material's fit.masking"
+    else:
+        where = "masking"
+    try:
+        masking_flag(masking)
+    except ValueError as e:
+        raise ValueError(f"{where}: {e}") from None
+    return masking
+
+
+def render_capture(material, description, *, chunk: int = 65536, masking: Optional[str] = None) -> Dict[str, Any]:
     """Render every image of a capture description (a folder, a capture.json path or a
-    :class:`CaptureDescription`) with ``material`` (``masking``: the microfacet lobes' masking form, see
-    :func:`~openpbr_fit.evaluate_bsdf`).
+    :class:`CaptureDescription`) with ``material``.  ``masking``: the microfacet lobes' masking form (see
+    :func:`~openpbr_fit.evaluate_bsdf`); None: the form recorded in the material's ``fit`` section (a fitted
+    material renders as it was fitted), else ``"separable"``.
 
     Returns ``{"images": [(H, W, 3) float64 arrays in the description's linear colour space,
     after exposure], "hit": (H, W) bool}``.  For ``srgb_texture`` captures the images are linear
     Rec.709 here; :func:`write_capture` encodes them.
     """
-    desc = _describe(description)
     mat = _material(material)
+    masking = material_masking(mat, masking)
+    desc = _describe(description)
     params = mat.parameters
     structure = structure_of(params).with_masking(masking)
     cam = desc.camera
@@ -135,23 +151,24 @@ def _write_image(path: Path, data: np.ndarray, fmt: str) -> None:
 
 
 def write_capture(out, material, description, *, noise: float = 0.0, seed: int = 0, fmt: str = "exr",
-                  overwrite: bool = False, masking: str = MASKINGS[0]) -> Path:
+                  overwrite: bool = False, masking: Optional[str] = None) -> Path:
     """Render ``material`` like ``description`` and write a complete capture folder at ``out``.
 
     ``fmt="exr"`` writes float EXR in the description's colour space (``srgb_texture`` becomes
     ``lin_rec709`` for EXR); ``fmt="png"`` writes 8-bit sRGB PNG (``color_space`` becomes
-    ``srgb_texture``; values above 1 clip, and the reader drops clipped pixels).
+    ``srgb_texture``; values above 1 clip, and the reader drops clipped pixels).  ``masking``: as in
+    :func:`render_capture`.
     """
     if fmt not in FORMATS:
         raise ValueError(f"format {fmt!r}: allowed {', '.join(FORMATS)}")
     if noise < 0 or not np.isfinite(noise):
         raise ValueError(f"noise {noise}: expected a relative noise level >= 0")
-    masking_flag(masking)  # a bad name fails before anything is rendered or written
     out = Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out} exists; pass overwrite=True (CLI: --force) to replace it")
-    desc = _describe(description)
     mat = _material(material)
+    masking = material_masking(mat, masking)  # a bad name fails before anything is rendered or written
+    desc = _describe(description)
     rendered = render_capture(mat, desc, masking=masking)
     rng = np.random.default_rng(seed)
     with open(desc.json_path, encoding="utf-8") as fh:

@@ -484,3 +484,5 @@ def test_masking_option():
     np.testing.assert_allclose(cor[1], sep[1], rtol=0.02)
     with pytest.raises(ValueError, match="separable.*height_correlated"):
         evaluate_bsdf(p, jnp.asarray(wo), jnp.asarray(wi), masking="smith")
+    with pytest.raises(TypeError, match="with_masking"):  # a name where the flag goes would mean True
+        Structure(height_correlated="separable")

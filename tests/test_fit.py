@@ -183,9 +183,15 @@ def test_masking_option_fits_a_capture_of_that_form(tmp_path_factory, scene, tmp
     assert main(["render", _material_file(tmp_path, truth), "--like", str(scene),
                  "-o", str(cap), "--masking", "height_correlated"]) == 0
     r = opf.fit(cap, structure="metal", masking="height_correlated")
-    assert r.material.fit["masking"] == "height_correlated"
+    assert r.material.fit["masking"] == "height_correlated" and "height_correlated masking" in repr(r)
     assert r.metrics["relative_rmse"] <= 1e-4
     _check_recovered(r, {k: v for k, v in truth.items() if k != "base_metalness"})
+    # a fitted material renders with the form it was fitted with, unless told otherwise
+    as_fitted = opf.render_capture(r.material, scene)["images"][3]
+    np.testing.assert_array_equal(as_fitted, opf.render_capture(r.material, scene, masking="height_correlated")["images"][3])
+    assert np.max(np.abs(as_fitted - opf.render_capture(r.material, scene, masking="separable")["images"][3])) > 1e-3
+    with pytest.raises(ValueError, match="fit.masking"):
+        opf.render_capture(opf.Material(truth, fit={"masking": "smith"}), scene)
     other = opf.fit(cap, structure="metal")
     assert other.material.fit["masking"] == "separable"
     assert other.metrics["relative_rmse"] > 10 * max(r.metrics["relative_rmse"], 1e-5)

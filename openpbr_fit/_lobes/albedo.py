@@ -41,8 +41,7 @@ import numpy as np
 
 from ._safe import jvp_by_partials_per_flag, materialise, safe_sqrt
 from .fresnel import metal_average_fresnel, metal_fresnel
-from .microfacet import ggx_reflection, isotropic_alpha
-from .tables import table_file
+from .microfacet import MASKINGS, ggx_reflection, isotropic_alpha
 
 __all__ = [
     "ggx_albedo",
@@ -63,6 +62,13 @@ __all__ = [
 _INV_PI = 0.31830988618379067
 _EC_AVG_FLOOR = 1e-7
 _UNORM = 65535.0
+
+
+def table_file(stem: str, masking: str = "separable") -> str:
+    """File name of a table: ``ggx_albedo`` / ``dielectric_albedo`` for one masking form."""
+    if masking not in MASKINGS:
+        raise ValueError(f"masking {masking!r}: expected one of {', '.join(MASKINGS)}")
+    return f"{stem}.npz" if masking == "separable" else f"{stem}_{masking}.npz"
 
 
 def _masking(height_correlated: bool) -> str:

@@ -188,8 +188,8 @@ _GGX_REFLECTION = jvp_by_partials_per_flag("nnnss", "s", _ggx_reflection_value)
 def ggx_reflection(wo, wi, alpha_t, alpha_b, height_correlated: bool = False):
     """GGX reflection without Fresnel: value = D(h) G2(wo, wi) / (4 |wo_z|) (= f |cos theta_i| with F = 1).
 
-    G2 is the separable G1(wo) G1(wi) by default (as Adobe's reference, and as the albedo tables of albedo.py
-    assume); ``height_correlated=True`` selects 1 / (1 + Lambda_o + Lambda_i) (static Python flag).
+    G2 is the separable G1(wo) G1(wi) by default (as Adobe's reference); ``height_correlated=True`` selects
+    1 / (1 + Lambda_o + Lambda_i) (static Python flag; albedo.py has tables for both forms).
     Returns (value, cos_d) with h = normalize(wo + wi) and cos_d = dot(wi, h) clipped to [0, 1] (the angle to
     use in the Fresnel factor).  value = 0 if wo_z <= 0 or wi_z <= 0.
     """

@@ -8,16 +8,18 @@ Public functions
 ----------------
 - ``cauchy_ior(ior, dispersion_scale, abbe_number, wavelength_nm)``: the spec's Cauchy-law IOR at one wavelength.
 - ``dispersion_iors(ior, dispersion_scale, abbe_number)`` -> (..., 3): IORs at ``WAVELENGTHS_NM`` (R, G, B).
-- ``rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta)`` -> (...): Walter et al. 2007 rough dielectric
-  BTDF * |wi_z| * (1 - F(|wo.h_t|, eta)), wi below the horizon.
-- ``rough_dielectric_transmission_rgb(wo, wi, alpha_t, alpha_b, eta_rgb)`` -> (..., 3): the same per channel
-  (dispersion: one IOR per channel).
+- ``rough_dielectric_transmission(wo, wi, alpha_t, alpha_b, eta, height_correlated=False)`` -> (...): Walter et al.
+  2007 rough dielectric BTDF * |wi_z| * (1 - F(|wo.h_t|, eta)), wi below the horizon.
+- ``rough_dielectric_transmission_rgb(wo, wi, alpha_t, alpha_b, eta_rgb, height_correlated=False)`` -> (..., 3): the
+  same per channel (dispersion: one IOR per channel).
 - ``thin_walled_fresnel(cos_i, eta)`` -> (...): reflectance 2R/(1+R) of a non-absorbing thin sheet (both faces and
   all internal bounces, R = single-interface Fresnel).
 - ``thin_walled_transmittance(cos_i, eta, transmission_color)`` -> (..., 3): its transmittance
   (1-R)/(1+R) times the absorption transmission_color^(1/cos theta_t).
-- ``thin_walled_specular_transmission(wo, wi, alpha_t, alpha_b)`` -> (...): the unrefracted, rough transmission lobe
-  of a thin sheet, peaked at wi = -wo, without its albedo factor.
+- ``thin_walled_specular_transmission(wo, wi, alpha_t, alpha_b, height_correlated=False)`` -> (...): the unrefracted,
+  rough transmission lobe of a thin sheet, peaked at wi = -wo, without its albedo factor.
+
+``height_correlated`` (static) selects the masking form of the microfacet lobes (see ``microfacet.py``).
 - ``thin_walled_subsurface_albedos(subsurface_color, anisotropy)`` -> (reflection RGB, transmission RGB): the spec's
   split S(1-g)/2, S(1+g)/2 of thin-walled subsurface.
 - ``diffuse_transmission(wo, wi, albedo_rgb, roughness)`` -> (..., 3): the diffuse transmission lobe f_- of
