@@ -82,7 +82,7 @@ from ._lobes.fresnel import (
     specular_weighted_ior,
 )
 from ._lobes.fuzz import fuzz_albedo, fuzz_reflection_and_albedo
-from ._lobes.microfacet import MASKINGS, alpha_from_roughness, ggx_reflection, isotropic_alpha
+from ._lobes.microfacet import MASKINGS, alpha_from_roughness, ggx_reflection, isotropic_alpha, masking_flag
 from ._lobes.thin_film import thin_film_conductor, thin_film_dielectric
 from ._lobes import transmission as _tr
 
@@ -142,13 +142,6 @@ class Structure:
     def on(self) -> tuple:
         """Names of the flags that are set."""
         return tuple(f.name for f in fields(self) if getattr(self, f.name))
-
-
-def masking_flag(masking: str) -> bool:
-    """``height_correlated`` for a masking name; ValueError naming the allowed values otherwise."""
-    if masking not in MASKINGS:
-        raise ValueError(f"masking {masking!r}: expected one of {', '.join(repr(m) for m in MASKINGS)}")
-    return masking == MASKINGS[1]
 
 
 #: Every opaque lobe on (metal, dielectric specular + diffuse, coat, fuzz, thin film, emission, anisotropy).

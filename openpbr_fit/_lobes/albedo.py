@@ -41,7 +41,7 @@ import numpy as np
 
 from ._safe import jvp_by_partials_per_flag, materialise, safe_sqrt
 from .fresnel import metal_average_fresnel, metal_fresnel
-from .microfacet import MASKINGS, ggx_reflection, isotropic_alpha
+from .microfacet import MASKINGS, ggx_reflection, isotropic_alpha, masking_flag
 
 __all__ = [
     "ggx_albedo",
@@ -64,21 +64,15 @@ _EC_AVG_FLOOR = 1e-7
 _UNORM = 65535.0
 
 
-def table_file(stem: str, masking: str = "separable") -> str:
+def table_file(stem: str, masking: str = MASKINGS[0]) -> str:
     """File name of a table: ``ggx_albedo`` / ``dielectric_albedo`` for one masking form."""
-    if masking not in MASKINGS:
-        raise ValueError(f"masking {masking!r}: expected one of {', '.join(MASKINGS)}")
-    return f"{stem}.npz" if masking == "separable" else f"{stem}_{masking}.npz"
-
-
-def _masking(height_correlated: bool) -> str:
-    return "height_correlated" if height_correlated else "separable"
+    return f"{stem}_{masking}.npz" if masking_flag(masking) else f"{stem}.npz"
 
 
 @functools.lru_cache(maxsize=None)
 def _load(stem: str, height_correlated: bool = False) -> dict[str, np.ndarray]:
     """The table file ``stem`` (``ggx_albedo`` / ``dielectric_albedo``) of one masking form, decoded."""
-    ref = importlib.resources.files(__package__).joinpath("data", table_file(stem, _masking(height_correlated)))
+    ref = importlib.resources.files(__package__).joinpath("data", table_file(stem, MASKINGS[int(height_correlated)]))
     with ref.open("rb") as fh, np.load(fh) as z:
         out = {}
         for k in z.files:

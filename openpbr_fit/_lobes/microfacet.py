@@ -46,6 +46,7 @@ __all__ = [
     "smith_g2",
     "smith_g2_separable",
     "MASKINGS",
+    "masking_flag",
     "ggx_reflection",
     "ggx_transmission",
     "isotropic_alpha",
@@ -53,6 +54,13 @@ __all__ = [
 
 #: The masking-shadowing forms of the lobes, by name; the first is the default (``height_correlated=False``).
 MASKINGS = ("separable", "height_correlated")
+
+
+def masking_flag(masking: str) -> bool:
+    """``height_correlated`` for a masking name; ValueError naming the allowed values otherwise."""
+    if masking not in MASKINGS:
+        raise ValueError(f"masking {masking!r}: expected one of {', '.join(repr(m) for m in MASKINGS)}")
+    return masking == MASKINGS[1]
 
 #: Smooth additive floor of the GGX alphas (Adobe: roughness >= 1e-3, i.e. alpha >= 1e-6).
 ALPHA_MIN = 1e-6

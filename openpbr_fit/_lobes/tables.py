@@ -213,9 +213,8 @@ def ggx_albedo_quadrature(mu: np.ndarray, alpha: float, n_x: int = N_QUAD_X, n_p
         oh = so * s[:, None] * cp[None, :] + m * c[:, None]  # wo.h
         zi = 2.0 * oh * c[:, None] - m  # wi.z
         ok = (oh > 0.0) & (zi > 0.0)
-        zc = np.clip(zi, 1e-150, 1.0)
-        lam_i = 0.5 * (np.sqrt(1.0 + alpha * alpha * (1.0 - zc * zc) / (zc * zc)) - 1.0)
-        lam_o = 0.5 * (np.sqrt(1.0 + alpha * alpha * (1.0 - m * m) / (m * m)) - 1.0)
+        lam_i = _lambda(zi, alpha)  # (zi <= 0 is masked out by ok)
+        lam_o = _lambda(m, alpha)
         g2 = 1.0 / ((1.0 + lam_o) * (1.0 + lam_i)) if masking == "separable" else 1.0 / (1.0 + lam_o + lam_i)
         val = np.where(ok, g2 * oh / m, 0.0) * w_th[:, None]
         out[k] = 2.0 * val.sum() * (np.pi / n_phi)
