@@ -28,9 +28,10 @@ from ._capture import (
     write_merl,
     write_table,
 )
-from ._cli import enable_compilation_cache
+from ._cache import CacheWarning, enable_compilation_cache
 from ._disable import RULES, disabled
 from ._errors import MaterialFileError, ParameterError
+from ._outputs import OutputError
 from ._fit import FitResult, fit
 from ._material import Material, MaterialWarning, validate_mtlx_string
 from ._parameters import MATERIAL_PARAMETERS, NUMERIC_PARAMETERS, PARAMETERS, ParameterSpec, defaults
@@ -50,4 +51,5 @@ __all__ = [
     "read_capture_description", "write_merl", "write_table",
     "render_capture", "write_capture",
     "fit", "FitResult", "compiler_options", "SOLVERS", "NormalLevenbergMarquardt", "enable_compilation_cache",
+    "CacheWarning", "OutputError",
 ]

@@ -14,7 +14,9 @@ executable it compiles there (``jax.experimental.serialize_executable``), keyed 
   dtype and weak type, and whether 64-bit mode is on,
 * the XLA compile options in use (:data:`COMPILER_OPTIONS`).
 
-A later process with the same key loads the executable (milliseconds) instead of rebuilding it.  A key
+A later process with the same key loads the executable (milliseconds) instead of rebuilding it, where the
+entry passes the trust checks of :mod:`openpbr_fit._cache` (the folder and file private to the user, the
+key it records, its HMAC, the globals its pickles import); one that fails them is removed.  A key
 that cannot be formed faithfully (a static argument whose ``repr`` shows a memory address), an entry
 that does not load, or a result that cannot be pickled falls back to ``filter_jit``; entries are
 written atomically, so a crash leaves no half-written file behind.
@@ -26,7 +28,6 @@ import contextlib
 import functools
 import hashlib
 import os
-import pickle
 import platform
 import re
 import secrets
@@ -36,19 +37,22 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from importlib import metadata
 from pathlib import Path
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import equinox as eqx
 import jax
 import numpy as np
 
+from . import _cache
+
 _FOLDER: Optional[Path] = None
+_SECRET: Optional[bytes] = None
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _LOAD_LOCK = threading.Lock()
 _SPANS: list = []
 """(start, end, 'build'|'load') of every build and load, perf_counter seconds (see :func:`spans`)."""
-FORMAT = 3
-"""Bumped when the layout of an entry changes."""
+FORMAT = 4
+"""Bumped when the layout of an entry changes (4: see :mod:`openpbr_fit._cache`)."""
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 """XLA options of every function compiled here.  XLA's CPU backend compiles each fused loop by default
 through an MLIR pipeline of its own ("fusion emitters"), which sets up a pattern set and context per
@@ -244,19 +248,49 @@ def is_building(ident: int) -> bool:
     return ident in _BUILDING
 
 
-def enable(folder) -> Path:
-    """Store and look up compiled functions in ``folder`` (created when missing)."""
-    global _FOLDER
+def enable(folder) -> Optional[Path]:
+    """Store and look up compiled functions in ``folder`` (created private, 0700, when missing).  Returns it,
+    or None (and says once why, see :mod:`openpbr_fit._cache`) where the folder is not to be trusted: then
+    the store stays off."""
+    global _FOLDER, _SECRET
     path = Path(folder)
-    path.mkdir(parents=True, exist_ok=True)
-    _FOLDER = path
+    try:
+        _cache.private_folder(path)
+        problem = _cache.trusted(path)
+    except OSError as e:
+        problem = f"it cannot be made ({e.strerror or e})"
+    if problem:
+        _not_used(path, problem)
+        return None
+    _FOLDER, _SECRET = path, None
     return path
+
+
+def _not_used(path: Path, problem: str) -> None:
+    _cache.say_once(f"the store of compiled functions {path} is not used: {problem}; the fit compiles afresh")
+
+
+def _store_in_use() -> Tuple[Optional[Path], Optional[bytes]]:
+    """(the store's folder, its HMAC secret), or (None, None) while no store is in use; the secret is read
+    (or made) on first use, and a secret that is not private turns the store off."""
+    global _SECRET
+    store = _FOLDER
+    if store is None:
+        return None, None
+    if _SECRET is None:
+        try:
+            _SECRET = _cache.secret(store)
+        except (OSError, _cache.Refused) as e:
+            _not_used(store, str(e))
+            disable()
+            return None, None
+    return store, _SECRET
 
 
 def disable() -> None:
     """Stop using the on-disk store (compiled functions stay cached in memory)."""
-    global _FOLDER
-    _FOLDER = None
+    global _FOLDER, _SECRET
+    _FOLDER = _SECRET = None
 
 
 def folder() -> Optional[Path]:
@@ -467,38 +501,46 @@ class CachedJit:
             _SPANS.append((t0, time.perf_counter(), "build"))
         return _Entry(compiled, box[0])
 
-    def _load(self, path: Path, n_in: int) -> Optional[_Entry]:
+    def _load(self, path: Path, n_in: int, key: str, key_secret: bytes) -> Optional[_Entry]:
+        """The entry at ``path`` (checked as :mod:`openpbr_fit._cache` says), or None: then an entry that was
+        refused or failed to load is removed, and a refusal is said once."""
         from jax.experimental import serialize_executable
 
+        if not os.path.lexists(path):
+            return None
         t0 = time.perf_counter()
         try:
-            with open(path, "rb") as f:
-                payload, n_out, skeleton = pickle.load(f)
+            n_out, skeleton, payload = _cache.read_entry(path, key_secret, key)
             in_tree = jax.tree_util.tree_structure((tuple(range(n_in)), {}))
             out_tree = jax.tree_util.tree_structure(tuple(range(n_out)))
             with _LOAD_LOCK:  # deserialising executables from several threads at once is not safe
                 _prepare_backend()
                 compiled = serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
-            _SPANS.append((t0, time.perf_counter(), "load"))
-            try:
-                os.utime(path)  # recently used: evicted last
-            except OSError:
-                pass
-            return _Entry(compiled, skeleton)
-        except Exception:  # a stale or damaged entry: rebuilt and replaced below
+        except _cache.Refused as e:
+            _cache.say_once(f"a compiled function in {path.parent} was refused and removed: {e}")
+            _discard(path)
             return None
+        except Exception:  # noqa: BLE001 - an entry of an older jaxlib, say: rebuilt and replaced
+            _discard(path)
+            return None
+        _SPANS.append((t0, time.perf_counter(), "load"))
+        try:
+            os.utime(path)  # recently used: evicted last
+        except OSError:
+            pass
+        return _Entry(compiled, skeleton)
 
     @staticmethod
-    def _store(path: Path, entry: _Entry, n_out: int) -> None:
+    def _store(path: Path, entry: _Entry, n_out: int, key: str, key_secret: bytes) -> None:
         from jax.experimental import serialize_executable
 
         try:
             with _LOAD_LOCK:
                 payload, _, _ = serialize_executable.serialize(entry.compiled)
-            data = pickle.dumps((payload, n_out, entry.out_static))
-        except Exception:
+            data = _cache.encode(key_secret, key, n_out, entry.out_static, payload)
+        except Exception:  # noqa: BLE001
             return  # not serialisable: kept in memory only
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")  # (0600)
         try:
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
@@ -513,7 +555,7 @@ class CachedJit:
 
     def __call__(self, *args, **kwargs):
         _check_cancelled()
-        store = _FOLDER
+        store, key_secret = _store_in_use()
         if store is None:
             return self._jitted(*args, **kwargs)
         treedef, static, leaves, key = self._signature(args, kwargs)
@@ -523,17 +565,13 @@ class CachedJit:
         if entry is None:  # this thread loads or builds it; another one that asks meanwhile waits for it
             try:
                 path = store / f"{key}.exe"
-                entry = self._load(path, len(leaves)) if path.exists() else None
-                outs = None
-                if entry is not None:
-                    if not self._light:
-                        _TURNS.arrive()  # loaded: this thread is not about to build
-                    try:  # the first run of a loaded executable is checked: a bad one is rebuilt
-                        outs = jax.block_until_ready(entry.compiled(*leaves))
-                    except Exception:
-                        entry = None
+                entry, outs = self._loaded_and_run(path, key, key_secret, leaves)
                 if entry is None:
-                    entry = self._built(path, treedef, static, leaves)
+                    # another process building the same entry now: wait for it and load what it stores
+                    with _cache.build_lock(path, self._waiting):
+                        entry, outs = self._loaded_and_run(path, key, key_secret, leaves)
+                        if entry is None:
+                            entry = self._built(path, treedef, static, leaves, key, key_secret)
                 entry = self._keep(key, entry)
             finally:
                 self._release(key, mine)
@@ -546,16 +584,37 @@ class CachedJit:
         return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
                                       is_leaf=lambda x: isinstance(x, _Slot))
 
+    def _loaded_and_run(self, path: Path, key: str, key_secret: bytes, leaves):
+        """(entry, its outputs) of the stored entry's first run, or (None, None) where there is none or it
+        fails: an entry that fails when first run is removed, not retried."""
+        entry = self._load(path, len(leaves), key, key_secret)
+        if entry is None:
+            return None, None
+        if not self._light:
+            _TURNS.arrive()  # loaded: this thread is not about to build
+        try:
+            return entry, jax.block_until_ready(entry.compiled(*leaves))
+        except Exception:  # noqa: BLE001
+            _discard(path)
+            return None, None
+
+    def _waiting(self) -> None:
+        """Between polls of another process's build lock: this thread holds no other back, and stops when
+        cancelled."""
+        if not self._light:
+            _TURNS.arrive()
+        _check_cancelled()
+
     def _signature(self, args, kwargs):
         """(treedef, static part, array leaves, key or None) of a call's arguments."""
         dynamic, static = eqx.partition((args, kwargs), eqx.is_array)
         leaves, treedef = jax.tree_util.tree_flatten(dynamic)
         return treedef, static, leaves, self._key(treedef, static, leaves)
 
-    def _built(self, path: Path, treedef, static, leaves) -> _Entry:
+    def _built(self, path: Path, treedef, static, leaves, key: str, key_secret: bytes) -> _Entry:
         """A new build, stored at ``path``."""
         entry = self._build(treedef, static, leaves)
-        self._store(path, entry, _count_slots(entry.out_static))
+        self._store(path, entry, _count_slots(entry.out_static), key, key_secret)
         return entry
 
     def _keep(self, key: str, entry: _Entry) -> _Entry:
@@ -588,7 +647,7 @@ class CachedJit:
         unless it is in memory or on disk already (a call loads it in milliseconds), being loaded or built
         now, or no store is enabled.  A call with the same key from another thread meanwhile waits for this
         build instead of building it too.  Raises :class:`Cancelled` as a call would."""
-        store = _FOLDER
+        store, key_secret = _store_in_use()
         if store is None:
             return
         treedef, static, leaves, key = self._signature(args, kwargs)
@@ -598,7 +657,9 @@ class CachedJit:
                 return
             mine = self._pending[key] = threading.Event()
         try:
-            self._keep(key, self._built(path, treedef, static, leaves))
+            with _cache.build_lock(path, wait=0.0) as got:  # another process building it: that one stores it
+                if got and not path.exists():
+                    self._keep(key, self._built(path, treedef, static, leaves, key, key_secret))
         finally:
             self._release(key, mine)
 
@@ -635,6 +696,13 @@ class _Slot:
 
     def __reduce__(self):
         return (_Slot, (self.index,))
+
+
+def _discard(path: Path) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
 
 
 def _evict(folder: Path, limit: int) -> None:

@@ -68,6 +68,7 @@ import numpy as np
 
 from . import _colour
 from ._colour import COLOR_SPACES
+from ._json import JSONProblem, read_json
 
 __all__ = [
     "CaptureError",
@@ -102,6 +103,9 @@ __all__ = [
     "load_table",
     "write_table",
     "load_samples",
+    "input_files",
+    "check_range",
+    "capture_bytes",
 ]
 
 
@@ -289,6 +293,16 @@ class Samples(eqx.Module):
             raise CaptureError(file, "exposure", "expected exposure > 0")
         if (quantum < 0).any():
             raise CaptureError(file, "quantum", "expected quantum >= 0 (a bound on the rounding of observed)")
+        facing = (wo[:, 2] > 0) & (wi[..., 2] > 0).any(axis=1)
+        if not facing.any():
+            raise CaptureError(file, "wi", "every sample has its view (wo) or all its lights (wi) at or below the "
+                               "horizon (z <= 0); expected directions above the surface, in the local frame n = +z")
+        negative = _negative_values(observed, file, "observed", "observed values")
+        lit = facing[:, None] & (wi[..., 2] > 0) & (illuminance > 0).any(-1)
+        if not ((observed > 0).any(-1) & lit.any(-1)).any():
+            raise CaptureError(file, "observed", "no lit sample has a positive value (every value is 0 or "
+                               "negative where a light above the horizon shines); expected a measurement")
+        _warn_negative(file or "samples", negative, observed.size, "observed values")
         m = rgb_to_acescg_matrix(space)
         observed = observed @ m.T
         quantum = quantum @ np.abs(m).T
@@ -483,6 +497,10 @@ class CaptureDescription:
 
 
 _UNIT_TOL = 1e-3
+MAX_SIDE = 65536
+"""Largest camera.width or camera.height accepted."""
+MAX_PIXELS = 1 << 28
+"""Largest camera.width x camera.height accepted (a 16K x 16K image)."""
 
 
 class _Reader:
@@ -517,9 +535,11 @@ class _Reader:
             raise self.error(key, f"expected {what} {'<' if strict_max else '<='} {maximum:g}, got {v:g}")
         return v
 
-    def integer(self, value, key: str, minimum: int = 1) -> int:
+    def integer(self, value, key: str, minimum: int = 1, maximum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
             raise self.error(key, f"expected an integer >= {minimum}, got {value!r}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"expected an integer <= {maximum}, got {value!r}")
         return int(value)
 
     def vec3(self, value, key: str, what: str = "3 finite numbers [x, y, z]", minimum: float | None = None) -> Vec3:
@@ -563,39 +583,30 @@ def _json_type(value) -> str:
             type(None): "null"}.get(type(value), "a number")
 
 
-def _no_duplicates(pairs):
-    out = {}
-    for k, v in pairs:
-        if k in out:
-            raise ValueError(f"duplicate key {k!r}")
-        out[k] = v
-    return out
-
-
-def _reject_constant(name):
-    raise ValueError(f"{name} is not valid JSON")
-
-
 def read_capture_description(folder: Union[str, os.PathLike], *, check_images: bool = True) -> CaptureDescription:
-    """Read and validate ``folder/capture.json`` (format version 1). Checks every key, that the
-    referenced files exist (images are not read here). Raises :class:`CaptureError`.
+    """Read and validate ``folder/capture.json`` (format version 1), or a capture description file of any
+    name (its folder is the capture folder). Checks every key, that the referenced files exist and lie
+    inside the capture folder once links are resolved (images are not read here). Raises
+    :class:`CaptureError`.
 
     ``check_images=False`` accepts image entries whose files do not exist yet (a *scene* to be
     rendered, see :func:`openpbr_fit.render_capture`)."""
     folder = Path(folder)
-    if folder.is_file() and folder.name == "capture.json":
-        folder = folder.parent
-    json_path = folder / "capture.json"
-    if not folder.is_dir():
-        raise CaptureError(folder, None, "capture folder does not exist (expected a folder holding capture.json)")
-    if not json_path.is_file():
-        raise CaptureError(json_path, None, "file not found (a capture folder must hold capture.json)")
+    if folder.is_file():
+        json_path, folder = folder, folder.parent
+    else:
+        json_path = folder / "capture.json"
+        if not folder.is_dir():
+            raise CaptureError(folder, None, "capture folder does not exist (expected a folder holding capture.json)")
+        if not json_path.is_file():
+            raise CaptureError(json_path, None, "file not found (a capture folder must hold capture.json)")
     r = _Reader(json_path)
     try:
-        with open(json_path, encoding="utf-8") as fh:
-            data = json.load(fh, object_pairs_hook=_no_duplicates, parse_constant=_reject_constant)
-    except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:
-        raise r.error(None, f"not valid JSON: {exc}") from None
+        data = read_json(json_path)
+    except JSONProblem as exc:
+        raise r.error(None, str(exc)) from None
+    except OSError as exc:
+        raise r.error(None, f"cannot read it ({exc.strerror or exc})") from None
 
     top = r.obj(data, "", required=("format", "version", "camera", "geometry", "images"),
                 optional=("color_space", "mask"))
@@ -623,8 +634,10 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
     up = r.axis(cam["up"], "camera.up")
     if np.linalg.norm(np.cross(forward / np.linalg.norm(forward), up)) < 1e-6:
         raise r.error("camera.up", "is parallel to look_at - position; expected a direction not along the view")
-    width = r.integer(cam["width"], "camera.width")
-    height = r.integer(cam["height"], "camera.height")
+    width = r.integer(cam["width"], "camera.width", maximum=MAX_SIDE)
+    height = r.integer(cam["height"], "camera.height", maximum=MAX_SIDE)
+    if width * height > MAX_PIXELS:
+        raise r.error("camera", f"{width} x {height} pixels; expected at most {MAX_PIXELS} pixels per image")
     ortho_height = fov = None
     if cam_type == "orthographic":
         ortho_height = r.number(cam["ortho_height"], "camera.ortho_height", minimum=0.0, strict_min=True)
@@ -663,14 +676,15 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
         for k in ("position", "normal", "tangent"):
             if k in geo:
                 name = r.string(geo[k], f"geometry.{k}", "an image path relative to the capture folder")
-                paths[k] = _existing(folder / name, json_path, f"geometry.{k}", "a 3-channel float image")
+                paths[k] = _existing(_within(folder, name, r, f"geometry.{k}"), json_path, f"geometry.{k}",
+                                     "a 3-channel float image")
         geometry = MapsGeometry(paths["position"], paths["normal"], paths.get("tangent"))
 
     # mask
     mask = None
     if "mask" in top:
         name = r.string(top["mask"], "mask", "an image path relative to the capture folder")
-        mask = _existing(folder / name, json_path, "mask", "a single-channel mask image")
+        mask = _existing(_within(folder, name, r, "mask"), json_path, "mask", "a single-channel mask image")
 
     # images
     imgs = top["images"]
@@ -681,8 +695,9 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
         key = f"images[{k}]"
         entry = r.obj(entry, key, required=("file", "lights"), optional=("exposure",))
         name = r.string(entry["file"], f"{key}.file", "an image path relative to the capture folder")
-        path = (_existing(folder / name, json_path, f"{key}.file", "an image file") if check_images
-                else folder / name)
+        path = _within(folder, name, r, f"{key}.file")
+        if check_images:
+            _existing(path, json_path, f"{key}.file", "an image file")
         exposure = r.number(entry.get("exposure", 1.0), f"{key}.exposure", minimum=0.0, strict_min=True)
         lights_json = entry["lights"]
         if not isinstance(lights_json, list):
@@ -708,6 +723,19 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
         images.append(ImageEntry(name, path, exposure, tuple(lights)))
 
     return CaptureDescription(folder, json_path, color_space, camera, geometry, mask, tuple(images))
+
+
+def _within(folder: Path, name: str, r: _Reader, key: str) -> Path:
+    """``folder / name``, where ``name`` is a relative path that stays inside the capture folder once links
+    are resolved (the format's image paths are relative to it)."""
+    if os.path.isabs(name):
+        raise r.error(key, f"{name!r} is an absolute path; expected a path relative to the capture folder")
+    path = folder / name
+    real, top = os.path.realpath(path), os.path.realpath(folder)
+    if not (real == top or real.startswith(top.rstrip(os.sep) + os.sep)):
+        raise r.error(key, f"{name!r} points to {real}, outside the capture folder {top}; expected a path "
+                      "inside the capture folder")
+    return path
 
 
 def _existing(path: Path, json_path: Path, key: str, what: str) -> Path:
@@ -935,6 +963,108 @@ def light_at(light: Light, position: np.ndarray) -> tuple[np.ndarray, np.ndarray
 # ------------------------------------------------------------------------------------------------
 
 
+MAX_NEGATIVE_SHARE = 0.5
+"""Largest share of negative values accepted in one image or table: noise around a subtracted black level
+leaves some below 0; a measurement mostly below 0 has a wrong black level or sign."""
+
+
+def _negative_values(values: np.ndarray, file, key: str | None, what: str) -> int:
+    """The number of negative entries of ``values``; CaptureError where they are more than
+    :data:`MAX_NEGATIVE_SHARE` of them."""
+    n = int(np.count_nonzero(values < 0))
+    if values.size and n > MAX_NEGATIVE_SHARE * values.size:
+        raise CaptureError(file, key, f"{n / values.size:.0%} of the {what} are negative; expected measured "
+                           "values >= 0 (noise around a black level may leave a small share below 0)")
+    return n
+
+
+def _warn_negative(file, negative: int, total: int, what: str) -> None:
+    if negative:
+        warnings.warn(f"{file}: {negative / total:.2%} of the {what} are negative (noise around a black "
+                      "level?); kept as measured", CaptureWarning, stacklevel=3)
+
+
+def _image_header(path: Path, key: str):
+    """(width, height, channels) from an image file's header; CaptureError where OpenImageIO cannot read it."""
+    import OpenImageIO as oiio
+
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise CaptureError(path, key, f"OpenImageIO cannot read it ({oiio.geterror().strip()}); "
+                           "expected an image in a format OpenImageIO reads")
+    try:
+        spec = inp.spec()
+        return spec.width, spec.height, spec.nchannels
+    finally:
+        inp.close()
+
+
+def _capture_images(desc: CaptureDescription):
+    """(path, key) of every image file a capture reads: the images, the mask and the geometry maps."""
+    files = [(e.path, f"images[{k}].file") for k, e in enumerate(desc.images)]
+    if desc.mask is not None:
+        files.append((desc.mask, "mask"))
+    if isinstance(desc.geometry, MapsGeometry):
+        files += [(getattr(desc.geometry, k), f"geometry.{k}") for k in ("position", "normal", "tangent")
+                  if getattr(desc.geometry, k) is not None]
+    return files
+
+
+def _check_headers(desc: CaptureDescription) -> None:
+    """Every image's size against camera.width x camera.height, from the headers alone."""
+    w, h = desc.camera.width, desc.camera.height
+    for path, key in _capture_images(desc):
+        iw, ih, _ = _image_header(path, key)
+        if (iw, ih) != (w, h):
+            raise CaptureError(path, key, f"image is {iw}x{ih}; expected {w}x{h} (camera.width x camera.height)")
+
+
+def _available_memory() -> int | None:
+    """Bytes of memory available to a new allocation (Linux's MemAvailable), or None where unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def capture_bytes(desc: CaptureDescription) -> int:
+    """An upper estimate of the memory :func:`load_capture` needs: the per-pixel geometry and one image's
+    working arrays, and every (pixel, image) sample twice (its parts and their concatenation)."""
+    p = desc.camera.width * desc.camera.height
+    n_l = max([1] + [len(e.lights) for e in desc.images])
+    per_sample = 8 * (3 + 3 * n_l + 3 * n_l + 1 + 3 + 3) + 4 * (2 + n_l)
+    return p * (8 * 3 * 8 + 8 * 3 * 6) + 2 * p * len(desc.images) * per_sample
+
+
+def _check_memory(desc: CaptureDescription) -> None:
+    need, have = capture_bytes(desc), _available_memory()
+    if have is not None and need > have:
+        cam = desc.camera
+        raise CaptureError(desc.json_path, "images", f"{len(desc.images)} images of {cam.width} x {cam.height} "
+                           f"pixels need about {need / 2**30:.1f} GiB to load, more than the {have / 2**30:.1f} GiB "
+                           "available; expected fewer or smaller images")
+
+
+def check_range(samples: "Samples", dtype) -> None:
+    """CaptureError where the samples' values or illuminances are too large or too small for ``dtype`` (the
+    fit's working precision): their magnitudes must lie within finfo.tiny^0.8 .. finfo.max^0.8 (about
+    1e-31 .. 1e30 for float32), which leaves room for the model's peaks and the residuals' squares."""
+    fin = np.finfo(np.dtype(dtype))
+    lo, hi = float(fin.tiny) ** 0.8, float(fin.max) ** 0.8
+    file = samples.meta.path or None
+    for key, arr in (("observed", samples.observed), ("illuminance (exposure x light illuminance)",
+                                                      samples.illuminance)):
+        top = float(np.max(np.abs(np.asarray(arr, dtype=np.float64))))
+        if top > hi or 0.0 < top < lo:
+            raise CaptureError(file, key, f"values up to {top:.3g} {'overflow' if top > hi else 'underflow'} "
+                               f"{np.dtype(dtype).name}; expected magnitudes within {lo:.0e} .. {hi:.0e} (scale the "
+                               "exposure or the light intensities, or fit with --dtype float64)")
+
+
 def load_capture(folder: Union[str, os.PathLike]) -> Samples:
     """Read a capture folder into :class:`Samples` (see the module docstring for the layout).
 
@@ -949,6 +1079,8 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
     w, h = cam.width, cam.height
     space = desc.canonical_color_space
     m = rgb_to_acescg_matrix(space)
+    _check_headers(desc)  # every image's size, before any per-pixel array is built
+    _check_memory(desc)
     geom = compute_geometry(cam, desc.geometry)
     p = w * h
 
@@ -965,7 +1097,8 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
     # per-light local directions and illuminance at every pixel (independent of the image data)
     counts = dict(miss=0, masked=0, nonfinite=0, clipped=0)
     parts: dict[str, list] = {k: [] for k in ("wo", "wi", "ill", "exp", "obs", "pix", "img", "lig", "qua")}
-    any_lit = False
+    any_lit = any_signal = False
+    negative = values_used = 0
     unlit_images: list[int] = []
     for k, entry in enumerate(desc.images):
         key = f"images[{k}].file"
@@ -986,6 +1119,8 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
         counts["clipped"] += int(drop_clip.sum())
         idx = np.flatnonzero(keep)
         q = idx.size
+        negative += _negative_values(values[idx], entry.path, key, "used pixel values")
+        values_used += values[idx].size
         lin = values[idx]
         if space == "srgb_texture":
             lin = srgb_eotf(lin)
@@ -1011,6 +1146,9 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
             wi_l = frame.to_local(wi_world)
             above = wi_l[:, 2] > 0
             e_acescg = (e @ m.T) * entry.exposure
+            if not np.isfinite(e_acescg).all():
+                raise CaptureError(desc.json_path, f"images[{k}].lights[{l_idx}]", "exposure x illuminance "
+                                   "overflows a float64; expected a product below 1e300")
             wi[:, l_idx] = wi_l
             ill[:, l_idx] = np.where(above[:, None], e_acescg, 0.0)
             lig[:, l_idx] = l_idx
@@ -1018,6 +1156,7 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
         if entry.lights and q > 0 and not image_lit:
             unlit_images.append(k)
         any_lit = any_lit or image_lit
+        any_signal = any_signal or bool(((lin > 0).any(-1) & (ill > 0).any(axis=(1, 2))).any())
         parts["wo"].append(wo_local[idx])
         parts["wi"].append(wi)
         parts["ill"].append(ill)
@@ -1036,10 +1175,14 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
         raise CaptureError(desc.json_path, "images", "no light reaches the visible surface: at every used "
                            "pixel every light is below the horizon (n . wi <= 0) or has zero illuminance; "
                            "expected light directions from the surface towards the light that face the camera side")
+    if not any_signal:
+        raise CaptureError(desc.json_path, "images", "no lit pixel has a positive value (the images are black "
+                           "or negative where the lights reach the sample); expected a measurement")
     for k in unlit_images:
         warnings.warn(f"{desc.json_path}: images[{k}]: no light of this image reaches a used pixel "
                       "(all below the horizon or zero); light directions point from the surface "
                       "towards the light", CaptureWarning, stacklevel=2)
+    _warn_negative(desc.folder, negative, values_used, "used pixel values")
     cat = {k: np.concatenate(v, axis=0) for k, v in parts.items()}
     wo_l = cat["wo"]
     # renormalise (numerical hygiene; the frames are orthonormal)
@@ -1135,6 +1278,9 @@ def load_merl(path: Union[str, os.PathLike], *, step: int | Sequence[int] = 1, c
     if len(steps) != 3 or any(s < 1 for s in steps):
         raise ValueError(f"step must be a positive int or 3 positive ints, got {step!r}")
     size = path.stat().st_size
+    if size < 12:
+        raise CaptureError(path, "header", f"file has {size} bytes; expected a 12-byte header (int32 theta_h, "
+                           "theta_d, phi_d bin counts) and 3 x 90 x 90 x 180 float64 values")
     with open(path, "rb") as fh:
         header = np.frombuffer(fh.read(12), dtype="<i4")
         if header.size != 3 or tuple(int(x) for x in header) != MERL_SHAPE:
@@ -1201,12 +1347,19 @@ def load_table(path: Union[str, os.PathLike], *, color_space: str | None = None)
             for k in ("wi", "wo", "value"):
                 if k not in z.files:
                     raise CaptureError(path, k, "missing required array (N, 3)")
-                a = z[k]
+                try:
+                    a = z[k]
+                except ValueError as exc:  # an object array (pickled Python objects) is not read
+                    raise CaptureError(path, k, f"cannot be read without unpickling Python objects ({exc}); "
+                                       "expected a numeric array of shape (N, 3)") from None
                 if a.ndim != 2 or a.shape[1] != 3 or not np.issubdtype(a.dtype, np.number):
                     raise CaptureError(path, k, f"expected a numeric array of shape (N, 3), got {a.dtype} {a.shape}")
                 arrays[k] = a.astype(np.float64)
             if "color_space" in z.files:
-                cs = z["color_space"]
+                try:
+                    cs = z["color_space"]
+                except ValueError:
+                    cs = np.asarray(None, dtype=object)  # an object array: refused just below
                 if cs.ndim != 0 or cs.dtype.kind not in "US":
                     raise CaptureError(path, "color_space", "expected a 0-d string array")
                 file_space = str(cs)
@@ -1230,13 +1383,29 @@ def load_table(path: Union[str, os.PathLike], *, color_space: str | None = None)
         _check_unit_rows(arr, path, cols[key], _UNIT_TOL)
     space = color_space if color_space is not None else (file_space or "lin_ap1")
     canonical_color_space(space, file=path, key="color_space")
+    below = (wi[:, 2] <= 0) | (wo[:, 2] <= 0)
+    if below.all():
+        raise CaptureError(path, cols["wi"], f"all {len(below)} rows have wi or wo at or below the horizon "
+                           "(z <= 0); expected reflection directions in the local frame n = +z")
+    if below.any():
+        warnings.warn(f"{path}: {int(below.sum())} of {len(below)} rows have wi or wo at or below the horizon "
+                      "(z <= 0); dropped (the fit models reflection)", CaptureWarning, stacklevel=2)
+        wi, wo, value = wi[~below], wo[~below], value[~below]
     meta = SamplesMeta(source="table", path=str(path), color_space=space)
-    return Samples.from_arrays(wo, wi, value, color_space=space, meta=meta)
+    return Samples.from_arrays(wo, wi, value, color_space=space, meta=meta,
+                               dropped=DropCounts(below_horizon=int(below.sum())))
 
 
 def _read_csv(path: Path):
-    with open(path, newline="", encoding="utf-8") as fh:
-        text = fh.read()
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise CaptureError(path, f"line {line}", f"not UTF-8 text (byte {exc.start}: "
+                           f"{data[exc.start:exc.start + 1]!r}); expected a UTF-8 (or ASCII) CSV file") from None
+    if text.startswith("\ufeff"):
+        text = text[1:]
     lines = [(no, ln) for no, ln in enumerate(text.splitlines(), start=1) if ln.strip() and not ln.lstrip().startswith("#")]
     if not lines:
         raise CaptureError(path, None, f"empty table; expected the header {','.join(TABLE_CSV_HEADER)}")
@@ -1277,6 +1446,16 @@ def write_table(path: Union[str, os.PathLike], wo, wi, value, *, color_space: st
 # ------------------------------------------------------------------------------------------------
 # Dispatch
 # ------------------------------------------------------------------------------------------------
+
+
+def input_files(path: Union[str, os.PathLike]) -> list[Path]:
+    """The files :func:`load_samples` reads for ``path`` (a capture's description, images, mask and maps, or
+    the table or MERL file itself); a capture's description is read and checked here."""
+    path = Path(path)
+    if path.is_dir() or path.name == "capture.json":
+        desc = read_capture_description(path)
+        return [desc.folder, desc.json_path] + [p for p, _ in _capture_images(desc)]
+    return [path]
 
 
 def load_samples(path: Union[str, os.PathLike], **kwargs) -> Samples:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import threading
 import time
@@ -11,7 +12,10 @@ import warnings
 from pathlib import Path
 from typing import List, Optional
 
+from ._cache import CacheWarning, cache_disabled_by_environment, enable_compilation_cache
+from ._capture import CaptureWarning
 from ._material import Material, MaterialWarning
+from ._outputs import Outputs, fill_text
 from ._parameters import format_table
 
 
@@ -22,12 +26,11 @@ def _cmd_params(args) -> int:
 
 def _cmd_convert(args) -> int:
     src, dst = Path(args.input), Path(args.output)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", MaterialWarning)
+    with Outputs(force=args.force, inputs=(src,)) as out:
+        staged = out.file(dst, "")
         material = Material.load(src)
-    for w in caught:
-        print(f"warning: {w.message}", file=sys.stderr)
-    material.save(dst, overwrite=args.force)
+        fill_text(staged, material.to_text(dst))
+        out.commit()
     print(f"wrote {dst}", file=sys.stderr)
     return 0
 
@@ -57,65 +60,49 @@ def _parse_freeze(items):
     return out
 
 
-def enable_compilation_cache(folder=None) -> Path:
-    """Turn on JAX's persistent compilation cache in a user cache folder (or ``folder``), and keep the
-    fitter's own compiled functions in its ``executables`` subfolder (see ``openpbr_fit._aot``: a
-    repeated fit then also skips tracing and lowering)."""
-    import os
-
-    import jax
-
-    from . import _aot
-
-    if folder is None:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        folder = os.path.join(base, "openpbr-fit", "jax")
-    Path(folder).mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
-    _aot.enable(Path(folder) / "executables")
-    return Path(folder)
-
-
 def _cmd_fit(args) -> int:
     import time
 
+    from ._capture import input_files
     from ._fit import fit
+    from ._report import is_report_folder, write_report
 
-    outputs = [Path(args.output)] + ([Path(args.mtlx)] if args.mtlx else [])
-    for out in outputs:
-        if out.exists() and not args.force:
-            raise FileExistsError(f"{out} exists; pass --force to replace it")
     if Path(args.output).suffix.lower() != ".json":
         raise ValueError(f"-o {args.output}: the fitted material is written as .json (use --mtlx for MaterialX)")
     if args.mtlx and Path(args.mtlx).suffix.lower() != ".mtlx":
         raise ValueError(f"--mtlx {args.mtlx}: expected a .mtlx file name")
-    if not args.no_cache:
-        enable_compilation_cache()
-    t0 = time.perf_counter()
+    inputs = input_files(args.folder) + ([Path(args.init)] if args.init else [])  # (reads capture.json: its errors first)
+    with Outputs(force=args.force, inputs=inputs) as out:  # every output checked and staged before the fit
+        staged_json = out.file(args.output, "-o")
+        staged_mtlx = out.file(args.mtlx, "--mtlx") if args.mtlx else None
+        staged_report = (out.folder(args.report, "--report", is_report_folder,
+                                    "a report folder (image_NNN.png, cost_vs_time.png, report.json) or an empty one")
+                         if args.report else None)
+        if not (args.no_cache or cache_disabled_by_environment()):
+            enable_compilation_cache()
+        t0 = time.perf_counter()
 
-    def progress(msg):
-        if not args.quiet:
-            print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
+        def progress(msg):
+            if not args.quiet:
+                print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
 
-    result = fit(
-        args.folder, solver=args.solver, init=args.init, freeze=_parse_freeze(args.freeze), free=args.free or (),
-        structure=args.structure, dtype=args.dtype, max_steps=args.max_steps, multistart=not args.no_multistart,
-        max_samples=args.max_samples, weight_floor=args.weight_floor, masking=args.masking, progress=progress,
-    )
-    result.material.save(args.output, overwrite=args.force)
-    if args.mtlx:
-        result.material.save(args.mtlx, overwrite=args.force)
-    if args.report:
-        from ._report import write_report
-
-        write_report(result, args.report)
+        result = fit(
+            args.folder, solver=args.solver, init=args.init, freeze=_parse_freeze(args.freeze), free=args.free or (),
+            structure=args.structure, dtype=args.dtype, max_steps=args.max_steps, multistart=not args.no_multistart,
+            max_samples=args.max_samples, weight_floor=args.weight_floor, masking=args.masking, progress=progress,
+        )
+        fill_text(staged_json, result.material.to_text(args.output))
+        if staged_mtlx is not None:
+            fill_text(staged_mtlx, result.material.to_text(args.mtlx))
+        if staged_report is not None:
+            write_report(result, staged_report)
+        out.commit()
     if not args.quiet:
         print(repr(result), file=sys.stderr)
         for w in result.warnings:
             print(f"warning: {w}", file=sys.stderr)
-        print(f"wrote {', '.join(str(o) for o in outputs)}" + (f" and a report in {args.report}" if args.report else ""),
+        written = [args.output] + ([args.mtlx] if args.mtlx else [])
+        print(f"wrote {', '.join(str(o) for o in written)}" + (f" and a report in {args.report}" if args.report else ""),
               file=sys.stderr)
     if not result.converged:
         print("openpbr-fit: the fit did not converge (outputs are complete; see fit.warnings)", file=sys.stderr)
@@ -134,6 +121,16 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer; expected a positive integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value}: expected a positive integer (>= 1)")
+    return value
+
+
 def _masking_option(p, render: bool = False) -> None:
     from ._bsdf import MASKINGS
 
@@ -148,6 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="openpbr-fit",
         description="Fit OpenPBR Surface 1.1 materials to captures and measured BRDF samples.",
     )
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("params", help="print the OpenPBR parameter table (ranges, defaults, units)")
@@ -178,16 +176,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--free", action="append", metavar="NAME", help="fit a parameter that is held by default")
     p.add_argument("--init", metavar="MATERIAL", help="start from this material (.json or .mtlx)")
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
-    p.add_argument("--max-steps", type=int, default=100, help="solver steps per start (default 100)")
-    p.add_argument("--max-samples", type=int, help="use at most this many samples (random subset)")
+    p.add_argument("--max-steps", type=_positive_int, default=100, help="solver steps per start (default 100)")
+    p.add_argument("--max-samples", type=_positive_int, help="use at most this many samples (random subset)")
     p.add_argument("--weight-floor", type=float, default=WEIGHT_FLOOR, metavar="SHARE",
                    help="share of each channel's mean added to every value in its residual's weight; larger "
                         f"weighs the dim values less (default {WEIGHT_FLOOR:g})")
     _masking_option(p)
     p.add_argument("--no-multistart", action="store_true", help="a single start instead of a roughness search")
-    p.add_argument("--no-cache", action="store_true", help="do not use JAX's persistent compilation cache")
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not use the compile cache (also: OPENPBR_FIT_NO_CACHE=1; it lives in "
+                        "OPENPBR_FIT_CACHE_DIR, else ~/.cache/openpbr-fit/jax)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.add_argument("--force", action="store_true", help="replace existing outputs")
+    p.add_argument("--force", action="store_true",
+                   help="replace existing outputs (a file, or a report folder; never an input)")
     p.set_defaults(func=_cmd_fit)
 
     p = sub.add_parser("render", help="render a material into a capture folder (synthetic data)",
@@ -207,14 +208,68 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """The project's warnings as one line each on stderr (others as Python shows them)."""
+    if issubclass(category, (MaterialWarning, CaptureWarning, CacheWarning)):
+        print(f"openpbr-fit: warning: {message}", file=sys.stderr)
+    else:
+        sys.stderr.write(warnings.formatwarning(message, category, filename, lineno, line))
+
+
+def _os_error(e: OSError) -> str:
+    where = " -> ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
+    return f"{where}: {e.strerror or e}" if where else str(e.strerror or e)
+
+
+INTERRUPTED = 130
+"""Exit status after an interrupt (Ctrl-C: 128 + SIGINT) or SIGTERM (also 130: nothing was written)."""
+
+
+def _terminate(signum, frame):
+    raise KeyboardInterrupt
+
+
 def main(argv: Optional[List[str]] = None) -> int:
+    """The command line; returns its exit status: 0 done, 2 bad input or unusable outputs (nothing
+    written), 3 a fit that did not converge (outputs complete), 130 interrupted (nothing written), 1 an
+    internal error.  No traceback is shown unless ``--debug`` is given."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except (ValueError, FileExistsError, FileNotFoundError) as e:
-        print(f"openpbr-fit: error: {e}", file=sys.stderr)
-        return 2
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _terminate)
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        for category in (MaterialWarning, CaptureWarning, CacheWarning):
+            warnings.simplefilter("always", category)  # each one is news (e.g. every clamped value)
+        try:
+            return args.func(args)
+        except KeyboardInterrupt:
+            print("openpbr-fit: interrupted; nothing was written", file=sys.stderr)
+            return INTERRUPTED
+        except Exception as e:  # noqa: BLE001 - every failure becomes one line (``--debug``: the traceback)
+            if args.debug:
+                raise
+            print(f"openpbr-fit: error: {_message(e)}", file=sys.stderr)
+            return 1 if _internal(e) else 2
+
+
+def _internal(e: BaseException) -> bool:
+    """Whether ``e`` is a failure of the program rather than of its input or environment."""
+    return not isinstance(e, (ValueError, OSError, RecursionError, MemoryError))
+
+
+def _message(e: BaseException) -> str:
+    if isinstance(e, (FileExistsError, FileNotFoundError)) and not e.filename:
+        return str(e)
+    if isinstance(e, OSError):
+        return _os_error(e)
+    if isinstance(e, RecursionError):
+        return "an input is nested too deeply to read"
+    if isinstance(e, MemoryError):
+        return "out of memory; use smaller or fewer images, or --max-samples"
+    if _internal(e):
+        return f"internal error ({type(e).__name__}: {e}); rerun with --debug for the traceback and report it"
+    return str(e)
 
 
 JOIN_SECONDS = 60.0
@@ -232,6 +287,10 @@ def run() -> None:
     written and closed by then, and tearing down JAX's client and executables took 0.24-0.33 s of a warm
     fit's ~2 s (measured from main's return to the process's exit)."""
     status = main()
+    if status == INTERRUPTED:  # nothing to wait for: no compile is wanted any more
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
     deadline = time.monotonic() + JOIN_SECONDS
     for thread in threading.enumerate():  # what the interpreter's shutdown would wait for (non-daemon threads)
         if thread is not threading.main_thread() and not thread.daemon:

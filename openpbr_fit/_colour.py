@@ -71,12 +71,12 @@ def matrix_to_acescg(name: str) -> np.ndarray:
 
 def write_matrices(path: Path = MATRICES_FILE) -> Path:
     """Compute the stored matrices with colour-science and write them (atomically) to ``path``."""
-    from ._material import write_atomic  # (that module imports this one)
+    from ._outputs import write_text
 
     data = {"format": 1, "source": f"colour-science {_colour().__version__}: matrix_RGB_to_RGB(sRGB, ACEScg, "
                                    "chromatic_adaptation_transform='Bradford')",
             "rec709_to_acescg": compute_rec709_to_acescg().tolist()}
-    write_atomic(path, json.dumps(data, indent=1) + "\n", overwrite=True)
+    write_text(path, json.dumps(data, indent=1) + "\n", overwrite=True)
     return path
 
 

@@ -69,7 +69,7 @@ import numpy as np
 import optimistix as optx
 
 from ._bsdf import MASKINGS, Structure, evaluate_bsdf, evaluate_emission, masking_flag, structure_of
-from ._capture import Samples, load_samples, predicted
+from ._capture import Samples, check_range, load_samples, predicted
 from ._disable import disabled
 from ._material import Material
 from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
@@ -1016,8 +1016,12 @@ def fit(
         masking_flag(masking)
     except ValueError as e:
         raise ValueError(f"{e} (--masking)") from None
+    for option, value in (("max_steps (--max-steps)", max_steps), ("max_samples (--max-samples)", max_samples)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+            raise ValueError(f"{option} {value!r}: expected a positive integer")
     say = progress or (lambda msg: None)
     samples = data if isinstance(data, Samples) else load_samples(data)
+    check_range(samples, dtype)  # values the working precision cannot hold fail here, before the solve
     if max_samples is not None:
         samples = samples.subsample(max_samples)
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import warnings
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple
@@ -25,6 +24,8 @@ import numpy as np
 
 from . import _colour
 from ._errors import MaterialFileError, ParameterError
+from ._json import JSONProblem, read_json
+from ._outputs import write_text
 from ._parameters import MATERIAL_PARAMETERS, PARAMETERS, defaults
 
 FORMAT = "openpbr-material"
@@ -157,17 +158,21 @@ class Material:
         raise MaterialFileError(f"{path}: unknown material file type {path.suffix!r}; allowed: .json, .mtlx")
 
     def save(self, path, *, overwrite: bool = False) -> Path:
-        """Write ``.json`` (every parameter, plus ``fit`` if present) or ``.mtlx``, atomically."""
+        """Write ``.json`` (every parameter, plus ``fit`` if present) or ``.mtlx``, atomically; an existing
+        file is replaced only with ``overwrite``, and the folder must exist."""
+        path = Path(path)
+        write_text(path, self.to_text(path), overwrite=overwrite)
+        return path
+
+    def to_text(self, path) -> str:
+        """The file's text for a ``.json`` or ``.mtlx`` name (see :meth:`save`)."""
         path = Path(path)
         suffix = path.suffix.lower()
         if suffix == ".json":
-            text = json.dumps(self.to_json(), indent=2) + "\n"
-        elif suffix == ".mtlx":
-            text = self.to_mtlx_string()
-        else:
-            raise MaterialFileError(f"{path}: unknown material file type {path.suffix!r}; allowed: .json, .mtlx")
-        write_atomic(path, text, overwrite=overwrite)
-        return path
+            return json.dumps(self.to_json(), indent=2) + "\n"
+        if suffix == ".mtlx":
+            return self.to_mtlx_string()
+        raise MaterialFileError(f"{path}: unknown material file type {path.suffix!r}; allowed: .json, .mtlx")
 
     def to_json(self) -> dict:
         doc = {
@@ -215,61 +220,15 @@ def _mx_name(name: str) -> str:
     return mx.createValidName(name or "material")
 
 
-def _umask() -> int:
-    """The process's umask, read without changing it where Linux tells it (``/proc/self/status``)."""
-    try:
-        with open("/proc/self/status", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError):
-        pass
-    mask = os.umask(0o022)  # elsewhere: read by setting it, and put back at once
-    os.umask(mask)
-    return mask
-
-
-def new_file_mode(path: Path, *, directory: bool = False) -> int:
-    """The permissions an output at ``path`` gets: those of the file it replaces, else what ``open`` would
-    give under the umask (a temporary from ``tempfile`` is private, 0600 / 0700, which a rename keeps)."""
-    try:
-        return os.stat(path).st_mode & 0o7777
-    except OSError:
-        return (0o777 if directory else 0o666) & ~_umask()
-
-
-def write_atomic(path: Path, text: str, *, overwrite: bool = False) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and a rename (the file gets the
-    permissions of the one it replaces, or the umask's)."""
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.chmod(tmp, new_file_mode(path))
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 # ----------------------------------------------------------------------------- JSON
 
 def _read_json(path: Path) -> Material:
     try:
-        text = path.read_text(encoding="utf-8")
+        doc = read_json(path)
+    except JSONProblem as e:
+        raise MaterialFileError(f"{path}: {e}") from None
     except OSError as e:
-        raise MaterialFileError(f"{path}: cannot read material file ({e.strerror or e})") from e
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as e:
-        raise MaterialFileError(f"{path}: not valid JSON (line {e.lineno}, column {e.colno}: {e.msg})") from e
+        raise MaterialFileError(f"{path}: cannot read material file ({e.strerror or e})") from None
     return material_from_json(doc, source=str(path), name=path.stem)
 
 
@@ -279,7 +238,7 @@ def material_from_json(doc: Any, source: str = "<material>", name: str = "materi
         raise MaterialFileError(f"{source}: a material file must hold a JSON object")
     if doc.get("format") != FORMAT:
         raise MaterialFileError(f"{source}: key 'format' must be {FORMAT!r}, got {doc.get('format')!r}")
-    if doc.get("version") != VERSION:
+    if type(doc.get("version")) is not int or doc.get("version") != VERSION:  # (true == 1 in Python)
         raise MaterialFileError(f"{source}: key 'version' must be {VERSION}, got {doc.get('version')!r}")
     allowed = {"format", "version", "openpbr_version", "color_space", "parameters", "fit", "name"}
     extra = sorted(set(doc) - allowed)
@@ -323,10 +282,14 @@ def _read_mtlx(path: Path) -> Material:
     if not path.is_file():
         raise MaterialFileError(f"{path}: no such MaterialX file")
     doc = mx.createDocument()
+    options = mx.XmlReadOptions()
+    options.readXIncludeFunction = _includes_within(path.parent)
     try:
-        mx.readFromXmlFile(doc, str(path))
+        mx.readFromXmlFile(doc, str(path), mx.FileSearchPath(str(path.parent)), options)
+    except MaterialFileError:
+        raise
     except Exception as e:  # MaterialX raises its own ExceptionParseError etc.
-        raise MaterialFileError(f"{path}: not a readable MaterialX document ({e})") from e
+        raise MaterialFileError(f"{path}: not a readable MaterialX document ({e})") from None
     shaders = [n for n in doc.getNodes() if n.getCategory() == SHADER_CATEGORY]
     if not shaders:
         raise MaterialFileError(f"{path}: no {SHADER_CATEGORY} node found")
@@ -360,7 +323,12 @@ def _read_mtlx(path: Path) -> Material:
         if inp.getNodeName() or inp.getOutputString() or inp.getInterfaceName() or not inp.getValueString():
             _warn(f"{path}: input {name!r} is connected, not a constant; using the default")
             continue
+        if inp.getType() != spec.type:
+            raise MaterialFileError(f"{path}: input {name!r} has type {inp.getType()!r}; expected {spec.type!r}")
         v = inp.getValue()
+        if v is None:  # MaterialX parses no value from the string
+            raise MaterialFileError(f"{path}: input {_describe(name)} has value {inp.getValueString()!r}, which is "
+                                    f"not a {spec.type}" + ("" if spec.type == "boolean" else " of finite numbers"))
         if spec.type == "boolean":
             values[name] = bool(v)
             continue
@@ -389,6 +357,23 @@ def _read_mtlx(path: Path) -> Material:
         values[name] = clamped
     mat_name = doc.getMaterialNodes()[0].getName() if doc.getMaterialNodes() else path.stem
     return Material(values, name=mat_name)
+
+
+def _includes_within(folder: Path):
+    """A MaterialX XInclude reader that reads only files inside ``folder`` (once links are resolved)."""
+    import MaterialX as mx
+
+    top = os.path.realpath(folder)
+
+    def read(doc, filename, search_path, options):
+        name = filename.asString()
+        real = os.path.realpath(os.path.join(top, name))
+        if not (real == top or real.startswith(top.rstrip(os.sep) + os.sep)):
+            raise MaterialFileError(f"{os.path.join(top, name)}: an XInclude of a MaterialX document reaches "
+                                    f"{real}, outside the document's folder {top}; expected a file inside it")
+        mx.readFromXmlFile(doc, real, search_path, options)
+
+    return read
 
 
 def _f32(x) -> float:

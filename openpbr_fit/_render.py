@@ -7,8 +7,9 @@ pixel of a capture description (same camera, geometry and lights)::
 
 and :func:`write_capture` writes a complete capture folder from it (``capture.json``, images,
 ``mask.png`` and ``ground_truth.json``), atomically: everything is written into a temporary
-folder beside the output and renamed into place, and an existing output folder is never
-replaced unless ``overwrite=True``.
+folder beside the output and renamed into place (:mod:`openpbr_fit._outputs`).  An existing output
+folder is replaced only with ``overwrite=True``, and only where it is a capture folder (it holds a
+``capture.json``) or empty; never the description's own folder or one that holds it.
 
 Noise (``noise=sigma``) is multiplicative Gaussian, seeded: ``pixel * (1 + sigma * N(0, 1))``,
 i.e. a relative noise level of sigma, matching the fitter's relative residuals.
@@ -16,11 +17,8 @@ i.e. a relative noise level of sigma, matching the fitter's relative residuals.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -31,7 +29,8 @@ import numpy as np
 from . import _aot, _colour
 from ._bsdf import MASKINGS, evaluate_bsdf, evaluate_emission, masking_flag, structure_of
 from ._capture import CaptureDescription, compute_geometry, light_at, read_capture_description, rgb_to_acescg_matrix
-from ._material import Material, new_file_mode
+from ._material import Material
+from ._outputs import Outputs, fill_text
 
 FORMATS = ("exr", "png")
 
@@ -119,16 +118,7 @@ def _describe(description) -> CaptureDescription:
     """A description from a CaptureDescription, a capture folder, or a scene .json file of any name."""
     if isinstance(description, CaptureDescription):
         return description
-    path = Path(description)
-    if path.is_file() and path.name != "capture.json":
-        tmp = Path(tempfile.mkdtemp(prefix="openpbr-scene-"))
-        shutil.copyfile(path, tmp / "capture.json")
-        try:
-            desc = read_capture_description(tmp, check_images=False)
-            return dataclasses.replace(desc, json_path=path, folder=path.parent)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
-    return read_capture_description(path, check_images=False)
+    return read_capture_description(description, check_images=False)
 
 
 def _write_image(path: Path, data: np.ndarray, fmt: str) -> None:
@@ -146,8 +136,17 @@ def _write_image(path: Path, data: np.ndarray, fmt: str) -> None:
     out = oiio.ImageOutput.create(str(path))
     if out is None or not out.open(str(path), spec):
         raise OSError(f"{path}: cannot write image ({oiio.geterror()})")
-    out.write_image(pixels)
-    out.close()
+    ok = out.write_image(pixels)
+    if not (out.close() and ok):
+        raise OSError(f"{path}: cannot write image ({out.geterror() or oiio.geterror()})")
+
+
+def is_capture_folder(folder: Path) -> bool:
+    """Whether ``folder`` holds a ``capture.json`` or is empty: what ``overwrite`` (``--force``) may replace."""
+    try:
+        return (Path(folder) / "capture.json").is_file() or not any(os.scandir(folder))
+    except OSError:
+        return False
 
 
 def write_capture(out, material, description, *, noise: float = 0.0, seed: int = 0, fmt: str = "exr",
@@ -163,34 +162,31 @@ def write_capture(out, material, description, *, noise: float = 0.0, seed: int =
         raise ValueError(f"format {fmt!r}: allowed {', '.join(FORMATS)}")
     if noise < 0 or not np.isfinite(noise):
         raise ValueError(f"noise {noise}: expected a relative noise level >= 0")
-    out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"{out} exists; pass overwrite=True (CLI: --force) to replace it")
     mat = _material(material)
     masking = material_masking(mat, masking)  # a bad name fails before anything is rendered or written
     desc = _describe(description)
-    rendered = render_capture(mat, desc, masking=masking)
-    rng = np.random.default_rng(seed)
-    with open(desc.json_path, encoding="utf-8") as fh:
-        doc = json.load(fh)
-    space = desc.canonical_color_space
-    if fmt == "png":
-        out_space = "srgb_texture"
-    else:
-        out_space = "lin_rec709" if space == "srgb_texture" else desc.color_space
-    doc["color_space"] = out_space
-    m_in = rgb_to_acescg_matrix(space)
-    m_out = rgb_to_acescg_matrix(out_space)
-    convert = np.linalg.inv(m_out) @ m_in  # description space -> output linear space
-    # light colours are given in the description's space: re-express them in the output space
-    for entry in doc["images"]:
-        for light in entry["lights"]:
-            key = "illuminance" if "illuminance" in light else "intensity"
-            light[key] = [float(v) for v in convert @ np.asarray(light[key], dtype=float)]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    os.chmod(tmp, new_file_mode(out, directory=True))  # not mkdtemp's private 0700 once renamed
-    try:
+    with Outputs(force=overwrite, inputs=(desc.folder, desc.json_path),
+                 force_hint="overwrite=True (CLI: --force)") as outputs:
+        # the output is checked (and staged) before the render: see openpbr_fit._outputs
+        tmp = outputs.folder(out, "", is_capture_folder, "a capture folder (one holding capture.json) or an empty one")
+        rendered = render_capture(mat, desc, masking=masking)
+        rng = np.random.default_rng(seed)
+        with open(desc.json_path, encoding="utf-8") as fh:
+            doc = json.load(fh)
+        space = desc.canonical_color_space
+        if fmt == "png":
+            out_space = "srgb_texture"
+        else:
+            out_space = "lin_rec709" if space == "srgb_texture" else desc.color_space
+        doc["color_space"] = out_space
+        m_in = rgb_to_acescg_matrix(space)
+        m_out = rgb_to_acescg_matrix(out_space)
+        convert = np.linalg.inv(m_out) @ m_in  # description space -> output linear space
+        # light colours are given in the description's space: re-express them in the output space
+        for entry in doc["images"]:
+            for light in entry["lights"]:
+                key = "illuminance" if "illuminance" in light else "intensity"
+                light[key] = [float(v) for v in convert @ np.asarray(light[key], dtype=float)]
         hit = rendered["hit"]
         for k, (entry, img) in enumerate(zip(doc["images"], rendered["images"])):
             img = img @ convert.T
@@ -207,18 +203,9 @@ def write_capture(out, material, description, *, noise: float = 0.0, seed: int =
         mask = (hit.astype(np.uint8) * 255)[..., None]
         _write_image(tmp / "mask.png", mask, "png")
         doc["mask"] = "mask.png"
-        (tmp / "capture.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        fill_text(tmp / "capture.json", json.dumps(doc, indent=2) + "\n")
         gt = mat.to_json()
         gt.pop("fit", None)
-        (tmp / "ground_truth.json").write_text(json.dumps(gt, indent=2) + "\n", encoding="utf-8")
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-            os.replace(out, old / out.name)
-            os.replace(tmp, out)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out
+        fill_text(tmp / "ground_truth.json", json.dumps(gt, indent=2) + "\n")
+        outputs.commit()
+    return Path(out)

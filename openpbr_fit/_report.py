@@ -1,4 +1,5 @@
-"""``--report DIR``: PNG pictures a person can judge a fit by.
+"""``--report DIR``: PNG pictures a person can judge a fit by, written into a folder that the command line has
+staged (see :mod:`openpbr_fit._outputs`: the report appears whole, with the other outputs, or not at all).
 
 * ``image_KKK.png`` per image: measured | fitted | error (x10), side by side, tone-mapped with one
   exposure per image (the 99th percentile of the measured values maps to 1) and sRGB-encoded.
@@ -10,11 +11,24 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
 
 from . import _colour
+
+
+_OWN = re.compile(r"image_\d{3,}\.png|cost_vs_time\.png|report\.json")
+"""The names of the files a report holds."""
+
+
+def is_report_folder(folder: Path) -> bool:
+    """Whether ``folder`` is empty or holds only files a report writes (what ``--force`` may replace)."""
+    try:
+        return all(e.is_file(follow_symlinks=False) and _OWN.fullmatch(e.name) for e in os.scandir(folder))
+    except OSError:
+        return False
 
 
 def _encode(x: np.ndarray) -> np.ndarray:
@@ -26,20 +40,21 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
 
     h, w, _ = rgb.shape
     data = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    out = oiio.ImageOutput.create(str(tmp))
+    out = oiio.ImageOutput.create(str(path))
     if out is None:
-        raise OSError(f"{path}: cannot create PNG writer ({oiio.geterror()})")
-    out.open(str(tmp), oiio.ImageSpec(w, h, 3, oiio.UINT8))
-    out.write_image(data)
-    out.close()
-    os.replace(tmp, path)
+        raise OSError(f"{path}: cannot create a PNG writer ({oiio.geterror()})")
+    if not out.open(str(path), oiio.ImageSpec(w, h, 3, oiio.UINT8)):
+        raise OSError(f"{path}: cannot write ({out.geterror() or oiio.geterror()})")
+    ok = out.write_image(data)
+    ok = out.close() and ok
+    if not ok:
+        raise OSError(f"{path}: cannot write ({out.geterror() or oiio.geterror()})")
 
 
 def write_report(result, folder) -> list:
-    """Write the report pictures of a :class:`~openpbr_fit._fit.FitResult` into ``folder``."""
+    """Write the report pictures of a :class:`~openpbr_fit._fit.FitResult` into ``folder`` (which exists: the
+    command line stages it, see :mod:`openpbr_fit._outputs`)."""
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
     written = []
     samples = result.samples
     obs = np.asarray(samples.observed, dtype=float)
@@ -79,14 +94,10 @@ def write_report(result, folder) -> list:
     ax.set_title(f"structure search: chosen {result.candidate.label}")
     fig.tight_layout()
     path = folder / "cost_vs_time.png"
-    tmp = folder / ".cost_vs_time.tmp.png"
-    fig.savefig(tmp)
+    fig.savefig(path)
     plt.close(fig)
-    os.replace(tmp, path)
     written.append(path)
     path = folder / "report.json"
-    tmp = folder / ".report.json.tmp"
-    tmp.write_text(json.dumps(result.fit_section(), indent=2))
-    os.replace(tmp, path)
+    path.write_text(json.dumps(result.fit_section(), indent=2), encoding="utf-8")
     written.append(path)
     return written

@@ -59,16 +59,20 @@ def test_partial_json_takes_defaults(tmp_path):
         ({"specular_roughness": 1.5}, r"specular_roughness .* = 1.5 is outside its range \[0, 1\]"),
         ({"specular_ior": 0.0}, r"specular_ior .* outside its range \(0, inf\)"),
         ({"coat_color": [0.5, -0.1, 0.5]}, r"coat_color .* channel 1 = -0.1 is outside its range \[0, 1\]\^3"),
-        ({"emission_luminance": float("nan")}, r"emission_luminance .* is not finite"),
         ({"geometry_normal": [0, 0, 1]}, r"geometry_normal is a geometry vector3 input"),
     ],
 )
 def test_strict_json_errors_name_the_parameter_and_range(tmp_path, params, match):
-    p = _write(tmp_path, json.dumps(_doc(**params)).replace("NaN", "NaN"))
+    p = _write(tmp_path, json.dumps(_doc(**params)))
     with pytest.raises(ParameterError, match=match) as info:
         Material.load(p)
     assert isinstance(info.value, ValueError)
     assert str(p) in str(info.value)
+
+
+def test_non_finite_values_are_refused_by_name():
+    with pytest.raises(ParameterError, match=r"emission_luminance .* is not finite"):
+        Material({"emission_luminance": float("nan")})
 
 
 @pytest.mark.parametrize(
@@ -80,6 +84,11 @@ def test_strict_json_errors_name_the_parameter_and_range(tmp_path, params, match
         (json.dumps({**_doc(), "color_space": "srgb_texture"}), r"'color_space' is 'srgb_texture'.*lin_ap1"),
         (json.dumps({**_doc(), "extra": 1}), r"unknown key\(s\) extra"),
         ("[1, 2]", r"must hold a JSON object"),
+        # NaN is no JSON: the reader says where it stands
+        ('{"format": "openpbr-material", "version": 1,\n "parameters": {"emission_luminance": NaN}}',
+         r"NaN at line 2, column 39 is not valid JSON"),
+        (json.dumps({**_doc(), "version": True}), r"'version' must be 1, got True"),  # (True == 1 in Python)
+        ("[" * 200000 + "]" * 200000, r"nested more than 64 levels deep at line 1, column 65"),
     ],
 )
 def test_broken_files_name_the_file(tmp_path, text, match):
@@ -87,6 +96,13 @@ def test_broken_files_name_the_file(tmp_path, text, match):
     with pytest.raises(MaterialFileError, match=match) as info:
         Material.load(p)
     assert str(p) in str(info.value)
+
+
+def test_a_file_that_is_not_utf8_is_named(tmp_path):
+    p = tmp_path / "m.json"
+    p.write_bytes(json.dumps(_doc(base_weight=0.5)).replace("material", "mat\xe9rial").encode("latin-1"))
+    with pytest.raises(MaterialFileError, match=r"m.json: not UTF-8 text \(byte \d+: b'\\xe9'\)"):
+        Material.load(p)
 
 
 def test_unknown_suffix_and_missing_file(tmp_path):
