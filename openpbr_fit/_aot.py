@@ -251,7 +251,7 @@ def is_building(ident: int) -> bool:
 def enable(folder) -> Optional[Path]:
     """Store and look up compiled functions in ``folder`` (created private, 0700, when missing).  Returns it,
     or None (and says once why, see :mod:`openpbr_fit._cache`) where the folder is not to be trusted: then
-    the store stays off."""
+    the store is off."""
     global _FOLDER, _SECRET
     path = Path(folder)
     try:
@@ -261,6 +261,7 @@ def enable(folder) -> Optional[Path]:
         problem = f"it cannot be made ({e.strerror or e})"
     if problem:
         _not_used(path, problem)
+        disable()
         return None
     _FOLDER, _SECRET = path, None
     return path

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator, Optional, Tuple
 
 __all__ = ["CacheWarning", "Refused", "default_folder", "private_folder", "trusted", "secret", "encode",
-           "decode", "read_entry", "build_lock", "lock_is_held", "LOCK_WAIT", "say_once",
+           "decode", "read_entry", "build_lock", "LOCK_WAIT", "say_once",
            "cache_disabled_by_environment", "enable_compilation_cache"]
 
 ENV_FOLDER = "OPENPBR_FIT_CACHE_DIR"
@@ -350,28 +350,9 @@ def build_lock(path: Path, check: Callable[[], None] = lambda: None,
     finally:
         if got:
             with contextlib.suppress(OSError):
-                os.unlink(lock)
+                if os.stat(lock, follow_symlinks=False).st_ino == os.fstat(fd).st_ino:  # (not a newer one's)
+                    os.unlink(lock)
         os.close(fd)  # (closing releases the lock)
-
-
-def lock_is_held(path: Path) -> bool:
-    """Whether another process holds ``path``'s build lock now."""
-    try:
-        import fcntl
-    except ImportError:
-        return False
-    lock = path.with_name(path.name + ".lock")
-    try:
-        fd = os.open(lock, os.O_RDWR | getattr(os, "O_NOFOLLOW", 0))
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        return True
-    finally:
-        os.close(fd)
-    return False
 
 
 # ------------------------------------------------------------------------------------------ turning it on

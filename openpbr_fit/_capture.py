@@ -597,7 +597,8 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
     else:
         json_path = folder / "capture.json"
         if not folder.is_dir():
-            raise CaptureError(folder, None, "capture folder does not exist (expected a folder holding capture.json)")
+            raise CaptureError(folder, None, "not found (expected a capture folder holding capture.json, or a "
+                               "capture description .json)")
         if not json_path.is_file():
             raise CaptureError(json_path, None, "file not found (a capture folder must hold capture.json)")
     r = _Reader(json_path)
@@ -760,10 +761,7 @@ def _read_image(path: Path, key: str, width: int, height: int, *, channels: str 
     """
     import OpenImageIO as oiio
 
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise CaptureError(path, key, f"OpenImageIO cannot read it ({oiio.geterror().strip()}); "
-                           "expected an image in a format OpenImageIO reads")
+    inp = _open_image(path, key)
     try:
         spec = inp.spec()
         if spec.width != width or spec.height != height:
@@ -984,14 +982,20 @@ def _warn_negative(file, negative: int, total: int, what: str) -> None:
                       "level?); kept as measured", CaptureWarning, stacklevel=3)
 
 
-def _image_header(path: Path, key: str):
-    """(width, height, channels) from an image file's header; CaptureError where OpenImageIO cannot read it."""
+def _open_image(path: Path, key: str):
+    """An OpenImageIO ImageInput of ``path`` (to be closed); CaptureError where OpenImageIO cannot read it."""
     import OpenImageIO as oiio
 
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise CaptureError(path, key, f"OpenImageIO cannot read it ({oiio.geterror().strip()}); "
                            "expected an image in a format OpenImageIO reads")
+    return inp
+
+
+def _image_header(path: Path, key: str):
+    """(width, height, channels) from an image file's header."""
+    inp = _open_image(path, key)
     try:
         spec = inp.spec()
         return spec.width, spec.height, spec.nchannels

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from openpbr_fit import _aot
+from openpbr_fit import _aot, _cache
 
 TRACES = []
 
@@ -76,7 +76,8 @@ def test_damaged_entry_is_rebuilt(store):
     _aot.CachedJit(_solve)(a, b, 1.0)
     (entry,) = store.glob("*.exe")
     entry.write_bytes(b"not an executable")
-    out = _aot.CachedJit(_solve)(a, b, 1.0)
+    with pytest.warns(_cache.CacheWarning, match="refused and removed: not an entry of this format"):
+        out = _aot.CachedJit(_solve)(a, b, 1.0)
     assert len(TRACES) == 2
     np.testing.assert_allclose(np.asarray(out["x"]), _expected(a, b, 1.0), rtol=1e-5)
     assert entry.read_bytes() != b"not an executable"
