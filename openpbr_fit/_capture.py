@@ -564,7 +564,7 @@ class _Reader:
         return tuple(float(c) for c in v / length)  # type: ignore
 
     def string(self, value, key: str, what: str = "a string") -> str:
-        if not isinstance(value, str) or not value:
+        if not isinstance(value, str) or not value or "\x00" in value:
             raise self.error(key, f"expected {what}, got {value!r}")
         return value
 

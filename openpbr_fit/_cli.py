@@ -26,6 +26,7 @@ def _cmd_params(args) -> int:
 
 def _cmd_convert(args) -> int:
     src, dst = Path(args.input), Path(args.output)
+    Material().to_text(dst)  # (an output name that is neither .json nor .mtlx fails first)
     with Outputs(force=args.force, inputs=(src,)) as out:
         staged = out.file(dst, "")
         material = Material.load(src)

@@ -71,7 +71,7 @@ import optimistix as optx
 from ._bsdf import MASKINGS, Structure, evaluate_bsdf, evaluate_emission, masking_flag, structure_of
 from ._capture import Samples, check_range, load_samples, predicted
 from ._disable import disabled
-from ._material import Material
+from ._material import Material, check_value
 from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from ._reparam import Partition, as_python, near_bound
 from ._solvers import SOLVERS, _normal_equations, prepare_summed, solve, solve_summed
@@ -1035,7 +1035,7 @@ def fit(
             start.update(Material.load(init).parameters)
     freeze = dict(freeze or {})
     for k, x in freeze.items():
-        start[k] = Material({k: x}).parameters[k]
+        start[k] = check_value(k, x, where="freeze (--freeze)")
     for k in free:
         if k not in PARAMETERS or not PARAMETERS[k].is_numeric:
             raise ValueError(f"--free {k}: not a float/color3 OpenPBR parameter; see `openpbr-fit params`")

@@ -253,7 +253,12 @@ def material_from_json(doc: Any, source: str = "<material>", name: str = "materi
     if not isinstance(params, dict):
         raise MaterialFileError(f"{source}: key 'parameters' must be an object of name: value")
     values = {k: check_value(k, v, where=source) for k, v in params.items()}
-    return Material(values, fit=doc.get("fit"), name=str(doc.get("name", name)))
+    fit = doc.get("fit")
+    if fit is not None and not isinstance(fit, dict):
+        raise MaterialFileError(f"{source}: key 'fit' must be an object (the fit's diagnostics), got {type(fit).__name__}")
+    if not isinstance(doc.get("name", name), str):
+        raise MaterialFileError(f"{source}: key 'name' must be a string, got {doc['name']!r}")
+    return Material(values, fit=fit, name=doc.get("name", name))
 
 
 # -------------------------------------------------------------------------- MaterialX

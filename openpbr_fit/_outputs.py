@@ -104,8 +104,8 @@ class Outputs:
         path = Path(os.path.abspath(path))
         parent = path.parent
         if not parent.is_dir():
-            what_parent = "is not a folder" if parent.exists() else "does not exist"
-            raise OutputError(f"{name}: the folder {parent} {what_parent}; create it first")
+            raise OutputError(f"{name}: {parent} is not a folder" if parent.exists() else
+                              f"{name}: the folder {parent} does not exist; create it first")
         real = _real(path)
         for t in self._targets:
             if _real(t.path) == real:

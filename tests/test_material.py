@@ -88,6 +88,8 @@ def test_non_finite_values_are_refused_by_name():
         ('{"format": "openpbr-material", "version": 1,\n "parameters": {"emission_luminance": NaN}}',
          r"NaN at line 2, column 39 is not valid JSON"),
         (json.dumps({**_doc(), "version": True}), r"'version' must be 1, got True"),  # (True == 1 in Python)
+        (json.dumps({**_doc(), "fit": [1]}), r"'fit' must be an object"),
+        (json.dumps({**_doc(), "name": {"a": 1}}), r"'name' must be a string"),
         ("[" * 200000 + "]" * 200000, r"nested more than 64 levels deep at line 1, column 65"),
     ],
 )

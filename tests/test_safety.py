@@ -440,6 +440,8 @@ def test_paths_stay_inside_the_capture_folder(plastic, tmp_path, capsys):
         (_garbage(plastic, tmp_path, "dotdot", change=lambda d: d["images"][0].update(file="../elsewhere.exr")),
          "outside the capture folder"),
         (linked, f"points to {outside}, outside the capture folder"),
+        (_garbage(plastic, tmp_path, "nul", change=lambda d: d["images"][0].update(file="images/0\x000.exr")),
+         "expected an image path relative to the capture folder"),
     ]
     for cap, message in cases:
         assert main(["fit", str(cap), "-o", str(tmp_path / "m.json"), "--no-cache"]) == 2
