@@ -7,7 +7,7 @@ model with the height-correlated masking form) and dtype
 (float32, float64): samples/s of evaluate_bsdf (jit, N direction pairs), samples/s of the dense
 forward-mode Jacobian with respect to every free float/colour parameter of that structure, and the
 compile time of each, each structure and dtype in a fresh process (the rates are the fastest of ten timed evaluations and five timed Jacobians after the compiling
-run: this machine's speed varies with its other load; the compile time is the first run's time less that).  Writes experiments/results/bench_bsdf.md and the README section
+run: this machine's speed varies with its other load; the compile time is the first run's time less that).  Writes experiments/results/bench_bsdf.md and the docs section (experiments/_docs.py)
 `bsdf-throughput`.  ``--only`` / ``--dtype`` restrict the run to some structures / dtypes (repeatable; e.g.
 ``--only "full opaque" --dtype float32``): such a partial run writes DIR/bench_bsdf_partial.md and leaves the
 README alone, as ``--quick`` does (DIR/bench_bsdf_quick.md).
@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import openpbr_fit as opf  # noqa: E402
-from _readme import replace_section  # noqa: E402
+from _docs import replace_section  # noqa: E402
 
 MATERIALS = {
     "diffuse-only": {"specular_weight": 0.0, "base_diffuse_roughness": 0.5},

@@ -13,7 +13,7 @@ chosen structure against the true one (from ground_truth.json), the relative RMS
 images, the wall and compile times.  A second table does the same (cold and warm) for noisy variants of
 the captures with a metal base or a layer: each rendered again from its ground_truth.json in its own
 scene with 1 % multiplicative noise (``write_capture(..., noise=0.01, seed=1)``), where the search ends
-at the noise instead of the floor.  Writes experiments/results/bench_fit.md and the README section
+at the noise instead of the floor.  Writes experiments/results/bench_fit.md and the docs section (experiments/_docs.py)
 `fit-timing`.
 """
 
@@ -30,7 +30,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
-from _readme import replace_section  # noqa: E402
+from _docs import replace_section  # noqa: E402
 
 LAYER_OF = {"coat_weight": "coat", "fuzz_weight": "fuzz", "thin_film_weight": "thin_film",
             "emission_luminance": "emission", "specular_roughness_anisotropy": "anisotropic"}

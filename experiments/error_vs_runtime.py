@@ -8,9 +8,8 @@ ground_truth.json), plus a plastic-like and a metal-like material rendered here 
 :func:`openpbr_fit.write_capture` at 32², 64² and 128² pixels in the data_synthetic sphere scene (same
 camera and 12 lights, so the 64² renders have exactly the sample count of the data captures).
 
-Each capture is fitted with its TRUE structure (``openpbr_fit._fit._Problem``: the fitter's residual
-function) from the fitter's data-driven start (``_fit._initial_values`` / ``_fit._layer_values``,
-``specular_roughness`` 0.3, starts clipped off the bounds with ``_fit._clip_start``) by
+Each capture is fitted with its TRUE structure (``openpbr_fit.fitting.build_problem``: the fitter's residual
+function at its data-driven start, ``specular_roughness`` 0.3, the free values kept off their bounds) by
 
 * ``lm`` (our ``NormalLevenbergMarquardt``), ``optx-lm``, ``gauss-newton``, ``dogleg``, ``bfgs``: the
   solvers of :func:`openpbr_fit._solvers.make_solver`, driven exactly as :func:`openpbr_fit._solvers.solve`
@@ -39,7 +38,7 @@ needed on that capture to reach the finest of ``LEVELS`` it reached (at least ``
 
 Writes DIR/error_vs_runtime.md, .csv (one row per capture, dtype and solver),
 error_vs_runtime_trajectories.csv, error_vs_runtime_<dtype>.png (relative RMSE against time) and
-error_vs_runtime_<dtype>_params.png (parameter error against time), and the README section
+error_vs_runtime_<dtype>_params.png (parameter error against time), and the docs section (experiments/_docs.py)
 ``error-vs-runtime`` (not with --quick, --no-readme or a custom selection).
 
 The full selection (``FULL``: 9 captures, float64 on the two 64² dielectrics) takes about 6-9 minutes on
@@ -74,11 +73,9 @@ import optimistix as optx  # noqa: E402
 from jax.experimental import io_callback  # noqa: E402
 
 import openpbr_fit as opf  # noqa: E402
-from openpbr_fit import _fit, _solvers  # noqa: E402
-from openpbr_fit._bsdf import structure_of  # noqa: E402
-from openpbr_fit._parameters import PARAMETERS, defaults  # noqa: E402
+from openpbr_fit import _solvers, fitting  # noqa: E402
 from openpbr_fit._reparam import Partition  # noqa: E402
-from _readme import replace_section  # noqa: E402
+from _docs import replace_section  # noqa: E402
 
 NAME = "error_vs_runtime"
 SECTION = "error-vs-runtime"
@@ -200,7 +197,7 @@ def _recorded_solver(name: str, rtol: float, atol: float):
 
 
 def _lm_options(part: Partition, dtype) -> Dict[str, Any]:
-    """The options the fitter gives ``lm`` (``_fit._run``): the box of the unconstrained parameters."""
+    """The options the fitter gives ``lm`` (``fitting.lm_run``): the box of the unconstrained parameters."""
     return {"box": part.box(dtype)} if hasattr(part, "box") else {}
 
 
@@ -310,25 +307,17 @@ class Setup:
 def make_setup(cap: Capture, dtype: str, start_roughness: float = START_ROUGHNESS) -> Setup:
     """The fitter's residual for the true structure and its data-driven start (call inside enable_x64)."""
     samples = cap.samples
-    start = defaults()
-    est = _fit._initial_values(samples, start)
     base, layers = cap.structure
-    v = _fit._layer_values(base, layers, start, est, from_data=True)
-    v["specular_roughness"] = start_roughness
-    free, _ = _fit._free_for(v, base, (), ())
-    v = {k: (x if k not in free else tuple(_fit._clip_start(k, x)) if PARAMETERS[k].type == "color3"
-             else float(_fit._clip_start(k, x))) for k, x in v.items()}
+    setup = fitting.build_problem(samples, "+".join((base,) + tuple(layers)), dtype=dtype,
+                                  start={"specular_roughness": start_roughness})
+    problem, part = setup.problem, setup.problem.partition
+    free = part.free
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
-    part = Partition(free, {k: x for k, x in _fit._as_dtype_values(v, jdt).items() if k not in free})
     obs = np.asarray(samples.observed, dtype=float)
-    weight = _fit._weights(obs)
-    problem = _fit._Problem(part, structure_of(v), wo=jnp.asarray(samples.wo, jdt), wi=jnp.asarray(samples.wi, jdt),
-                            illuminance=jnp.asarray(samples.illuminance, jdt),
-                            exposure=jnp.asarray(samples.exposure, jdt), observed=jnp.asarray(obs, jdt),
-                            weight=jnp.asarray(weight, jdt))
+    weight = np.asarray(problem.weight, dtype=float)
     truth = np.concatenate([np.ravel(np.asarray(cap.truth[n], dtype=float)) for n in free])
     rtol, atol = (1e-5, 1e-6) if dtype == "float32" else (1e-9, 1e-10)  # the fitter's defaults
-    return Setup(problem, part, part.pack(v, dtype=jdt), jdt, obs, weight, truth, part.labels(), rtol, atol)
+    return Setup(problem, part, setup.u0, jdt, obs, weight, truth, part.labels(), rtol, atol)
 
 
 class Evaluator:
@@ -807,7 +796,7 @@ def write_outputs(out: Path, rows, traj_rows, curves, adam_lr, adam_scores, tune
 
     head = (f"Written by `python experiments/error_vs_runtime.py` ({os.cpu_count()} CPU cores, "
             f"jax {jax.__version__}, {total:.0f} s in all). Every solver minimises the fitter's residual "
-            f"(`_fit._Problem`, true structure) from the fitter's data-driven start (specular_roughness "
+            f"(`fitting.build_problem`, true structure) from the fitter's data-driven start (specular_roughness "
             f"{args.start_roughness:g}); errors against the noise-free images and ground_truth.json. Plots: "
             f"`experiments/results/{NAME}_<dtype>.png` (relative RMSE) and `..._params.png` (parameter error).\n")
     text = "\n".join([head] + summary + comp + ["* " + n for n in notes])

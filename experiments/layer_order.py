@@ -3,15 +3,15 @@
     python experiments/layer_order.py [--examples DIR] [--out DIR]
 
 A layer round of the structure search queues the thin film first on a parent whose residual's chromatic
-share (``openpbr_fit._fit._chroma``) exceeds ``FILM_FIRST_CHROMA``, and otherwise after the coat and the
+share (``openpbr_fit.fitting.chroma``) exceeds ``SearchConfig.film_first_chroma``, and otherwise after the coat and the
 fuzz; it queues the fuzz before the coat on a parent that the data outshine at grazing views by more than
-``FUZZ_FIRST_EXCESS`` (``openpbr_fit._fit._grazing_excess``).  This script renders 13 layered materials (thin films on metals and dielectrics, coats and fuzz,
+``SearchConfig.fuzz_first_excess`` (``openpbr_fit.fitting.grazing_excess``).  This script renders 13 layered materials (thin films on metals and dielectrics, coats and fuzz,
 white and tinted, on example materials of the specification) like data_synthetic/ (a sphere, 64x64
 pixels, 12 directional lights), once clean and once with 1 % noise, fits each with ``openpbr_fit.fit``
 (the default search) in this process, and reports the better base's chromatic share beside the true and
 the chosen structure, and which layer the round queued first.
 
-Writes DIR/layer_order.md and the README section ``layer-order``.
+Writes DIR/layer_order.md and the docs section (experiments/_docs.py) ``layer-order``.
 """
 
 from __future__ import annotations
@@ -29,9 +29,9 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import openpbr_fit as opf  # noqa: E402
-from openpbr_fit import _fit  # noqa: E402
+from openpbr_fit import fitting  # noqa: E402
 from openpbr_fit._render import write_capture  # noqa: E402
-from _readme import replace_section  # noqa: E402
+from _docs import replace_section  # noqa: E402
 from make_synthetic import sphere_scene  # noqa: E402
 from recovery import structure_label  # noqa: E402
 
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
                 rows.append(dict(name=name, noise=noise, truth=truth, chosen=r.fit_section()["structure"], film=film,
                                  film_ok=film_ok,
                                  base=better.label, chroma=better.chroma, grazing=better.grazing_excess,
-                                 first=_fit._layer_order(better.chroma, parent_grazing=better.grazing_excess)[0],
+                                 first=fitting.layer_order(better.chroma, parent_grazing=better.grazing_excess)[0],
                                  wall=wall))
                 row = rows[-1]
                 print(f"{name:34s} {100 * noise:.0f} %  true {truth:22s} chosen {row['chosen']:22s} "
@@ -124,10 +124,10 @@ def main(argv=None) -> int:
              "",
              f"* The better base's chromatic share (`residual_chroma` of its candidate): {min(film):.2f}–{max(film):.2f} "
              f"under a thin film, {min(other):.2f}–{max(other):.2f} under a coat or fuzz; threshold "
-             f"`FILM_FIRST_CHROMA` = {_fit.FILM_FIRST_CHROMA}.",
+             f"`SearchConfig.film_first_chroma` = {fitting.SearchConfig().film_first_chroma}.",
              f"* Its grazing excess (`grazing_excess`, the mean of −r at views beyond 60°): "
              f"{min(fuzz):.3f}–{max(fuzz):.3f} under fuzz, {min(coat):.3f}–{max(coat):.3f} under a coat; threshold "
-             f"`FUZZ_FIRST_EXCESS` = {_fit.FUZZ_FIRST_EXCESS}.",
+             f"`SearchConfig.fuzz_first_excess` = {fitting.SearchConfig().fuzz_first_excess}.",
              f"* The round queued the true layer first in {right} of {len(rows)} captures; "
              f"the chosen structure is the true one in {sum(r['chosen'] == r['truth'] for r in rows)} of {len(rows)}; "
              f"the film's thickness and IOR are within 2 % of the truth in {sum(bool(r['film_ok']) for r in rows)} of "

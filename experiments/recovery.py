@@ -24,7 +24,7 @@ the capture cannot tell its values apart) is shown but not held against it, and 
 counts the fits whose ``fit.warnings`` report a misfit that is not noise (with the right structure, on clean
 data, below the significance floor, and on noisy data, white, a fit should not report one).
 
-Writes DIR/recovery.md, DIR/recovery.csv and the README section ``recovery`` (not with ``--limit`` or
+Writes DIR/recovery.md, DIR/recovery.csv and the docs section (experiments/_docs.py) ``recovery`` (not with ``--limit`` or
 ``--quick``; ``--quick``: 2 materials, clean only, 32 px, DIR/recovery_quick.md/.csv).
 """
 
@@ -52,10 +52,10 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import openpbr_fit as opf  # noqa: E402
-from openpbr_fit._disable import disabled  # noqa: E402
-from openpbr_fit._fit import MISFIT  # noqa: E402
+from openpbr_fit import irrelevant as disabled  # noqa: E402  (what the fitter freezes)
+from openpbr_fit.fitting import MISFIT  # noqa: E402
 from openpbr_fit._parameters import PARAMETERS, defaults  # noqa: E402
-from _readme import replace_section  # noqa: E402
+from _docs import replace_section  # noqa: E402
 
 NOISE = 0.01
 QUICK_MATERIALS = ("open_pbr_gray_card", "open_pbr_toner_black")

@@ -9,7 +9,7 @@
 Two measures of an image error, over the used pixels of all images:
 * image rel. RMSE, sqrt(sum (ours - ref)^2 / sum ref^2): dominated by the brightest pixels;
 * per-pixel rel. RMSE, the fit's own ``relative_rmse`` (each pixel's error divided by its value plus
-  1 % of the image mean, see ``openpbr_fit._fit``): every pixel counts alike, which is what the fit
+  1 % of the image mean, see ``openpbr_fit.fitting.weights``): every pixel counts alike, which is what the fit
   minimises at the default weight floor.
 A renderer difference confined to dim pixels shows in the second only, and a fit that trades the
 highlight for the dim pixels shows in the first.  "misfit reported": whether the fit's warnings say that
@@ -19,7 +19,7 @@ residual's neighbour correlation in brackets).
 3. Fit each capture whose default fit misses 2 % again with larger residual weight floors
    (``weight_floor``, FLOORS), which weigh the dim values less.
 
-Writes experiments/results/reference_captures.md and the README sections `reference-render` and
+Writes experiments/results/reference_captures.md and the docs section (experiments/_docs.py)s `reference-render` and
 `reference-fit`.
 """
 
@@ -38,8 +38,8 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import openpbr_fit as opf  # noqa: E402
-from _readme import replace_section  # noqa: E402
-from openpbr_fit._fit import MISFIT, _metrics  # noqa: E402  (_metrics: the fit's own measures)
+from _docs import replace_section  # noqa: E402
+from openpbr_fit.fitting import MISFIT, metrics  # noqa: E402  (metrics: the fit's own measures)
 
 DEFAULT = ROOT.parent / "shared" / "reference" / "captures"
 SHOWN = ("base_metalness", "base_color", "base_diffuse_roughness", "specular_color", "specular_roughness",
@@ -73,7 +73,7 @@ def render_table(folders):
             sel = samples.image == k
             pred[sel] = ours["images"][k].reshape(-1, 3)[samples.pixel[sel]]
         rel = image_rmse(pred, obs)
-        per_pixel = _metrics(samples, obs, pred)[0]["relative_rmse"]
+        per_pixel = metrics(samples, obs, pred)[0]["relative_rmse"]
         rows.append(f"| {folder.name} | {len(samples)} | {100 * rel:.3f} % | {100 * per_pixel:.3f} % | "
                     f"{'yes' if rel <= 0.02 else 'NO'} |")
         print(rows[-1], flush=True)

@@ -7,7 +7,7 @@ Data: shared/reference/bsdf_eval_public.npz (or tests/data/ copy), computed with
 whose reference exceeds 1e3 in some channel (near-delta lobes).  Emission is compared the same way.
 
 Usage:  python experiments/reference_compare.py [--worst N] [--npz PATH]
-Writes experiments/results/reference_compare.md and, if README.md has the markers
+Writes experiments/results/reference_compare.md and, if the docs have the markers
 <!-- reference-compare:start --> / <!-- reference-compare:end -->, replaces the text between them.
 """
 
@@ -199,7 +199,7 @@ def main(argv=None):
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text("# BSDF vs Adobe openpbr-bsdf reference\n\n" + text + "\n")
     sys.path.insert(0, str(ROOT / "experiments"))
-    from _readme import replace_section
+    from _docs import replace_section
 
     replace_section("reference-compare", text)
     return 0

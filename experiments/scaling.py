@@ -11,7 +11,7 @@ fresh subprocess (so that compile caches and peak memory are its own), which
    solver ``lm``), then again (three times up to 20000 samples, the fastest counts): the first call
    includes compilation, the later ones reuse the compiled programs; compile time = first wall time -
    later wall time; per-iteration time = a later call's solve time on all samples / its iterations
-   (for more than ``_fit.SEARCH_SAMPLES`` samples the fitter first
+   (for more than ``SearchConfig.samples`` samples the fitter first
    solves on a 6000-sample subset, then refines on all samples: the per-iteration time is the
    refinement's);
 2. times one LM iteration directly: the normal equations (residual, forward-mode Jacobian, JᵀJ and
@@ -25,10 +25,10 @@ structures from ``dielectric`` to ``dielectric+anisotropic+coat+fuzz+thin_film``
 solve stage).  ``--no-million-fit`` skips the fit above ``FIT_LIMIT`` samples (only the iteration
 timing runs there; the fit time is then estimated as the iterations of the 10⁵ refinement times the
 measured iteration).  The fitter's refine sums its normal equations over chunks of
-``_fit.SEARCH_SAMPLES`` samples, each evaluated by the search's compiled solve; the iteration timing
+``SearchConfig.samples`` samples, each evaluated by the search's compiled solve; the iteration timing
 does the same (so its first call compiles that solve for the chunk shape).
 
-Writes DIR/scaling.md, DIR/scaling.csv, DIR/scaling.png and the README section ``scaling`` (not with
+Writes DIR/scaling.md, DIR/scaling.csv, DIR/scaling.png and the docs section (experiments/_docs.py) ``scaling`` (not with
 --quick).
 """
 
@@ -61,7 +61,7 @@ QUICK_FIT_LIMIT = 6000  # --quick: the 30000-sample row only times one LM iterat
 QUICK_STRUCTURES = ("dielectric", "dielectric+coat")
 NOISE = 0.01
 """Relative (multiplicative Gaussian) noise of the table values: with noise-free data the fitter would stop
-after its 6000-sample search (a fit below ``_fit.SIGNIFICANCE`` is not refined on all samples), and the
+after its 6000-sample search (a fit below ``SearchConfig.significance`` is not refined on all samples), and the
 samples sweep would not measure the fit on all samples."""
 FIT_LIMIT = 200_000  # with --no-million-fit, above this many samples the fit is skipped
 CHILD_TIMEOUT = 1800
@@ -133,13 +133,12 @@ def child(cfg: Dict[str, Any]) -> Dict[str, Any]:
 
     t_start = time.perf_counter()
     import jax
-    import jax.numpy as jnp
 
     import openpbr_fit as opf
-    from openpbr_fit import _fit
-    from openpbr_fit._bsdf import structure_of
-    from openpbr_fit._parameters import PARAMETERS, defaults
-    from openpbr_fit._reparam import Partition
+    from openpbr_fit import fitting
+    from openpbr_fit._parameters import PARAMETERS
+
+    SEARCH_SAMPLES = fitting.SearchConfig().samples
 
     n, structure = int(cfg["n"]), cfg["structure"]
     out: Dict[str, Any] = {"n": n, "structure": structure, "rss_import_mb": _rss_mb()}
@@ -173,29 +172,19 @@ def child(cfg: Dict[str, Any]) -> Dict[str, Any]:
 
     if cfg["step"]:
         # one LM iteration on all samples at the fitter's start values, in float32
-        start = defaults()
-        est = _fit._initial_values(samples, start)
-        base, *layers = structure.split("+")
-        v = _fit._layer_values(base, tuple(sorted(layers)), start, est, from_data=True)
-        free, _ = _fit._free_for(v, base, (), ())
-        v = {k: (x if k not in free else tuple(_fit._clip_start(k, x)) if PARAMETERS[k].type == "color3"
-                 else float(_fit._clip_start(k, x))) for k, x in v.items()}
-        jdt = jnp.float32
-        part = Partition(free, {k: x for k, x in _fit._as_dtype_values(v, jdt).items() if k not in free})
-        obs = np.asarray(samples.observed, dtype=float)
-        arrays = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
-                      observed=obs, weight=_fit._weights(obs))
+        setup = fitting.build_problem(samples, structure)
+        part, structure_ = setup.problem.partition, setup.problem.structure
         # as the fitter's refine does: every sample in chunks of the search's size, each chunk's normal
         # equations from the search's compiled solve (one step: an evaluation), summed on the host
-        chunks = _fit._Chunks(arrays, _fit.SEARCH_SAMPLES, lambda a: jnp.asarray(np.asarray(a, dtype=jdt)))
-        problems = chunks.problems(part, structure_of(v))
-        u = part.pack(v, dtype=jdt)
+        chunks = fitting.Chunks.of(setup.problem, SEARCH_SAMPLES)
+        problems = chunks.problems(part, structure_)
+        u = setup.u0
 
         def step(_, y):
-            return _fit._summed_normal_equations(problems, y, "lm", 100, 1e-5, 1e-6)
+            return fitting.normal_equations(problems, y)
 
         def forward(_, y):
-            return chunks.predict(structure_of(v), part.unpack(y))
+            return chunks.predict(structure_, part.unpack(y))
 
         out["chunks"] = len(problems)
 
@@ -348,7 +337,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool) -> None:
-    from openpbr_fit import _fit  # here, after the children: the parent's memory is not measured
+    from openpbr_fit.fitting import SearchConfig  # here, after the children: the parent's memory is not measured
+
+    SEARCH_SAMPLES = SearchConfig().samples
 
     out.mkdir(parents=True, exist_ok=True)
     suffix = "_quick" if args.quick else ""
@@ -366,7 +357,7 @@ def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool
              f"`opf.fit(samples, structure=..., multistart=False)` called once cold and again warm (compile = "
              f"cold − warm wall time; warm: the fastest of 3 calls up to 20000 samples); one LM iteration = "
              f"the normal equations on all samples (residual, forward-mode Jacobian, JᵀJ, Jᵀr), summed over "
-             f"chunks of {_fit.SEARCH_SAMPLES} samples as in the fitter's refine; peak memory = the process's "
+             f"chunks of {SEARCH_SAMPLES} samples as in the fitter's refine; peak memory = the process's "
              f"`ru_maxrss`. Plot: "
              f"`experiments/results/{NAME}.png`.\n",
              "Against the number of samples (dielectric):\n",
@@ -413,8 +404,8 @@ def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool
                      + ", ".join(f"{r['structure']} at {r['samples']} samples (relative RMSE {r['rel_rmse']:.2g})"
                                  for r in worse) + "; their iteration counts are those of that descent.")
     chunked = [r for r in samples_rows if (r.get("chunks") or 1) > 1]
-    notes.append(f"Above {_fit.SEARCH_SAMPLES} samples the refine's normal equations are summed over chunks of "
-                 f"{_fit.SEARCH_SAMPLES} samples, each evaluated by the search's compiled solve ("
+    notes.append(f"Above {SEARCH_SAMPLES} samples the refine's normal equations are summed over chunks of "
+                 f"{SEARCH_SAMPLES} samples, each evaluated by the search's compiled solve ("
                  + (", ".join(f"{r['samples']} samples: {r['chunks']} chunks" for r in chunked) or "no row here")
                  + "), so the forward-mode Jacobian's working memory is that of one chunk, and no capture size "
                    "compiles anything the search has not.")
@@ -435,7 +426,7 @@ def write_outputs(out: Path, samples_rows, param_rows, args, total, readme: bool
     print(text)
     if readme:
         sys.path.insert(0, str(ROOT / "experiments"))
-        from _readme import replace_section
+        from _docs import replace_section
 
         replace_section(SECTION, text)
 

@@ -11,7 +11,7 @@ structure (the true one; the structure search is not run) in float32 and in floa
 * non-finite (NaN/Inf) BSDF values over the capture's samples, evaluated at the true values with the
   structure that the fit traces;
 * non-finite entries of the Jacobian of the weighted residuals (``jax.jacfwd`` of
-  ``openpbr_fit._fit._Problem`` with respect to the unconstrained vector) at every multi-start start
+  ``openpbr_fit.fitting.build_problem``'s problem, with respect to the unconstrained vector) at every multi-start start
   and at the solution;
 * non-finite values in the solve's outcome (fitted values, their unconstrained vector, the cost,
   the predicted pixels);
@@ -51,11 +51,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import openpbr_fit as opf  # noqa: E402
-from openpbr_fit import _fit  # noqa: E402
-from openpbr_fit._bsdf import evaluate_bsdf, structure_of  # noqa: E402
-from openpbr_fit._parameters import PARAMETERS, defaults  # noqa: E402
-from openpbr_fit._reparam import SNAP_TOLERANCE, Partition  # noqa: E402
-from _readme import replace_section  # noqa: E402
+from openpbr_fit import fitting  # noqa: E402
+from openpbr_fit._bsdf import evaluate_bsdf  # noqa: E402
+from openpbr_fit._parameters import PARAMETERS  # noqa: E402
+from openpbr_fit._reparam import SNAP_TOLERANCE  # noqa: E402
+from _docs import replace_section  # noqa: E402
 
 COND_LIMIT = 1e8
 ERROR_LIMIT = 0.01
@@ -127,24 +127,25 @@ class Case:
     remedy: str = ""
 
 
-_MS = ", ".join(f"{r:g}" for r in _fit.ROUGHNESS_STARTS)
+STARTS, SEARCH = fitting.StartsConfig(), fitting.SearchConfig()
+_MS = ", ".join(f"{r:g}" for r in STARTS.roughness)
 
 
 def _film_grid() -> str:
     """The film's grid of starts (the fit's constants)."""
-    ts = _fit.FILM_GRID_THICKNESS
-    return (f"a grid of thin_film_ior ({', '.join(f'{n:g}' for n in _fit.FILM_GRID_IOR)}) x thin_film_thickness "
+    ts = STARTS.film_grid_thickness
+    return (f"a grid of thin_film_ior ({', '.join(f'{n:g}' for n in STARTS.film_grid_ior)}) x thin_film_thickness "
             f"({len(ts)} values, {min(ts):g}-{max(ts):g} um)")
 
 
 def _layer_starts(layer: str) -> str:
-    starts = getattr(_fit, "LAYER_STARTS", {}).get(layer) or []
-    return "; ".join(", ".join(f"{k} {v:g}" for k, v in s.items()) for s in starts) or "no starts"
+    starts = fitting.layer_starts(layer, STARTS)
+    starts = starts if isinstance(starts, list) else []
+    return "; ".join(", ".join(f"{k} {v:g}" for k, v in s.values.items()) for s in starts if s.values) or "no starts"
 
 
 def _variance_floor() -> str:
-    sig = getattr(_fit, "SIGNIFICANCE", None)
-    return ("max(16 eps, " + f"{sig:g})^2" if sig else "(16 eps)^2")
+    return f"max(16 eps, {SEARCH.significance:g})^2"
 _BOUND = (f"bounded parameters are sigmoid/softplus images of the unconstrained vector, so a bound is approached "
           f"geometrically and a value within {SNAP_TOLERANCE:g} of a closed bound is snapped onto it when the cost "
           f"does not grow (its standard error is then reported as one-sided; it is still reported as undetermined "
@@ -163,7 +164,7 @@ CASES: List[Case] = [
     Case("anisotropy_1", "metal, specular_roughness_anisotropy 1",
          {"base_metalness": 1.0, "base_color": (0.9, 0.6, 0.4), "specular_roughness": 0.3,
           "specular_roughness_anisotropy": 1.0}, "metal+anisotropic",
-         remedy=f"the anisotropy starts at {_fit.LAYER_START['specular_roughness_anisotropy']:g} and can reach 1 "
+         remedy=f"the anisotropy starts at {dict(STARTS.layer_weights)['specular_roughness_anisotropy']:g} and can reach 1 "
                 f"only through the sigmoid; " + _BOUND),
     Case("ior_1.0001", "specular_ior 1.0001 (no visible specular)",
          {"base_color": (0.3, 0.3, 0.3), "specular_roughness": 0.3, "specular_ior": 1.0001}, "dielectric",
@@ -236,7 +237,7 @@ CASES: List[Case] = [
          remedy=f"multi-start over specular_roughness ({_MS}); " + _UNDET),
     Case("degenerate", "specular_weight and specular_ior both free",
          {"base_color": (0.3, 0.3, 0.3), "specular_roughness": 0.3}, "dielectric", free=("specular_weight",),
-         remedy=f"by default specular_weight is frozen ({_fit.FIXED_BY_DEFAULT['specular_weight']}); "
+         remedy=f"by default specular_weight is frozen ({fitting.FIXED_BY_DEFAULT['specular_weight']}); "
                 + _UNDET),
 ]
 QUICK = ("roughness_0", "ior_1.0001", "grazing_only")
@@ -288,31 +289,13 @@ def _condition(jac: np.ndarray) -> float:
     return float(s[0] / s[-1]) if s[-1] > 0 else float("inf")
 
 
-def _setup(samples, case: Case, jdt):
-    """The fit's problem and its multi-start starting vectors, built as `_fit.fit` builds them."""
-    start = defaults()
-    est = _fit._initial_values(samples, start)
-    parts = case.structure.split("+")
-    base, layers = parts[0], tuple(sorted(parts[1:]))
-    values0 = _fit._layer_values(base, layers, start, est, from_data=True)
-    free, _ = _fit._free_for(values0, base, case.free, ())
-    structure = structure_of(values0)
-    obs = np.asarray(samples.observed, dtype=float)
-    arrays = dict(wo=jnp.asarray(samples.wo, jdt), wi=jnp.asarray(samples.wi, jdt),
-                  illuminance=jnp.asarray(samples.illuminance, jdt), exposure=jnp.asarray(samples.exposure, jdt),
-                  observed=jnp.asarray(obs, jdt), weight=jnp.asarray(_fit._weights(obs), jdt))
-    starts = []
-    part = None
-    for r in _fit.ROUGHNESS_STARTS:
-        v = dict(values0)
-        if "specular_roughness" in free:
-            v["specular_roughness"] = r
-        v = {k: (x if k not in free else tuple(_fit._clip_start(k, x)) if PARAMETERS[k].type == "color3"
-                 else float(_fit._clip_start(k, x))) for k, x in v.items()}
-        part = Partition(free, {k: x for k, x in _fit._as_dtype_values(v, jdt).items() if k not in free})
-        starts.append(part.pack(v, dtype=jdt))
-    problem = _fit._Problem(part, structure, **arrays)
-    return problem, starts, free, structure
+def _setup(samples, case: Case, dtype: str):
+    """The fit's problem and its multi-start starting vectors (one per roughness start), as the fitter builds
+    them (``fitting.build_problem``)."""
+    setups = [fitting.build_problem(samples, case.structure, free=case.free, dtype=dtype,
+                                    start={"specular_roughness": r}) for r in STARTS.roughness]
+    problem = setups[-1].problem
+    return problem, [s.u0 for s in setups], problem.partition.free, problem.structure
 
 
 def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
@@ -325,17 +308,17 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
     fit_time = time.perf_counter() - t0
     with jax.enable_x64(dtype == "float64"):
         jdt = jnp.float64 if dtype == "float64" else jnp.float32
-        problem, starts, free, structure = _setup(samples, case, jdt)
+        problem, starts, free, structure = _setup(samples, case, dtype)
         # a layer the fit removed (its weight set to 0 at no cost) leaves its inputs disabled, not free
         dropped = [k for k in free if k not in result.free]
         if set(result.free) - set(free) or not set(dropped) <= set(result.disabled):
             raise RuntimeError(f"{case.name}: the fit's free parameters {result.free} differ from the set-up's {free}")
         # BSDF at the truth, with the structure the fit traces
-        tv = _fit._as_dtype_values(truth, jdt)
+        tv = fitting.as_dtype_values(truth, jdt)
         bsdf = _bsdf_values(tv, _S(structure), jnp.asarray(samples.wo[:, None, :], jdt), jnp.asarray(samples.wi, jdt))
         jac_start = sum(_nonfinite(_jacobian(problem, u0)) for u0 in starts)
         fitted = result.parameters
-        u = problem.partition.pack(_fit._as_dtype_values(fitted, jdt), dtype=jdt)
+        u = problem.partition.pack(fitting.as_dtype_values(fitted, jdt), dtype=jdt)
         jac = np.asarray(_jacobian(problem, u))
         r = np.asarray(problem(u), dtype=float)
         cost = 0.5 * float(np.sum(r * r))
@@ -345,7 +328,7 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
     solve_bad = (_nonfinite(u) + _nonfinite([result.candidate.cost, cost]) + _nonfinite(result.predicted)
                  + sum(_nonfinite(fitted[k]) for k in free))
     # ... and the weight of a removed layer is arbitrary too (the layer without effect, e.g. a film of thickness 0)
-    removed = {w for layer, w in _fit.LAYER_WEIGHT.items()
+    removed = {w for layer, w in fitting.LAYER_WEIGHT.items()
                if getattr(structure, layer) and not getattr(result.structure, layer)}
     errors = {k: _param_error(k, fitted[k], truth[k]) for k in free if k not in dropped and k not in removed}
     worst = max(errors, key=errors.get) if errors else ""
@@ -365,8 +348,8 @@ def measure(samples, case: Case, dtype: str) -> Dict[str, Any]:
         "worst_fitted": fitted.get(worst), "worst_true": truth.get(worst),
         "undetermined": ";".join(k for k in result.undetermined if k in free),
         "dropped": ";".join(dropped),
-        "misfit": ("-" if result.whiteness is None or result.whiteness.pairs < _fit.WHITE_MIN_PAIRS else
-                   "yes" if any(w.startswith(_fit.MISFIT) for w in result.warnings) else "no"),
+        "misfit": ("-" if result.whiteness is None or result.whiteness.pairs < fitting.NoiseConfig().min_pairs else
+                   "yes" if any(w.startswith(fitting.MISFIT) for w in result.warnings) else "no"),
         "fit_time": fit_time,
     }
 
@@ -433,10 +416,10 @@ def summary(rows: List[Dict[str, Any]], cases: Sequence[Case]) -> str:
     out = [f"Over all {len(rows)} fits ({len(set(r['case'] for r in rows))} cases x "
            f"{len(set(r['dtype'] for r in rows))} dtypes), {total_bad} non-finite values were found "
            f"({n_values} BSDF values at the truth, {n_jac} Jacobian entries at the solutions, plus the Jacobians "
-           f"at {len(_fit.ROUGHNESS_STARTS)} starts per fit). A case is hard when a value is non-finite, the fit "
+           f"at {len(STARTS.roughness)} starts per fit). A case is hard when a value is non-finite, the fit "
            f"does not converge, cond(J) > {COND_LIMIT:.0e} or the largest parameter error exceeds {ERROR_LIMIT}."]
-    above = [r for r in rows if r["relative_rmse"] > _fit.SIGNIFICANCE]
-    out[0] += (f" Of the {len(above)} fits that end above a relative RMSE of {_fit.SIGNIFICANCE:g}, "
+    above = [r for r in rows if r["relative_rmse"] > SEARCH.significance]
+    out[0] += (f" Of the {len(above)} fits that end above a relative RMSE of {SEARCH.significance:g}, "
                f"{sum(r['misfit'] == 'yes' for r in above)} report in their warnings a misfit that is not noise "
                f"(\"misfit reported\"; '-': too few neighbouring pixels in the subset to tell; below it none can).")
     if easy:
@@ -457,7 +440,7 @@ def write_outputs(rows, cases, out: Path, stem: str, size: int, n_samples: int) 
             f"{n_samples} samples of each), each fitted with its true "
             f"structure (`opf.fit(samples, structure=..., dtype=...)`, default solver and multi-start). "
             f"Non-finite counts: BSDF values at the truth over the samples / entries of the residual Jacobian at "
-            f"the {len(_fit.ROUGHNESS_STARTS)} starts / at the solution / in the solve's outcome. cond(J): 2-norm "
+            f"the {len(STARTS.roughness)} starts / at the solution / in the solve's outcome. cond(J): 2-norm "
             f"condition number of the column-scaled Jacobian at the solution. Error: absolute for [0, 1] "
             f"parameters, relative to max(|truth|, 1) otherwise, the largest over the free parameters.")
     cases_text = "\n".join(f"* `{c.name}`: {c.what}; structure {c.structure}"

@@ -34,7 +34,6 @@ import secrets
 import tempfile
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from importlib import metadata
 from pathlib import Path
 from typing import Any, Callable, Dict, Optional, Tuple
@@ -43,7 +42,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from . import _cache
+from . import _cache, _threads
 
 _FOLDER: Optional[Path] = None
 _SECRET: Optional[bytes] = None
@@ -69,183 +68,6 @@ MAX_BYTES = 1 << 30
 """The store keeps at most this many bytes of entries: after a write, the least recently used ones
 (by modification time, refreshed on every load) are removed down to 3/4 of it (entries of an older
 version of the package are never used again and go first)."""
-
-
-class Cancelled(Exception):
-    """Raised in a thread whose :func:`cancel_when` check says its work is no longer wanted: by a call of a
-    :class:`CachedJit` function, and between the trace, the lowering and the XLA compile of a build."""
-
-
-_CANCEL = threading.local()
-_BUILDING: set = set()
-"""Idents of the threads inside a build now (see :func:`is_building`)."""
-
-
-@contextlib.contextmanager
-def cancel_when(check: Callable[[], bool], before_build: Optional[Callable[[], None]] = None):
-    """Within this block, in this thread, a compiled function's call (and each stage of a build) first asks
-    ``check()`` and raises :class:`Cancelled` when it is true.  An XLA compile cannot be interrupted once
-    begun; this stops the work of a thread before its next trace, lowering, compile or run.
-    ``before_build()``, when given, is called before a build begins: it may wait, or raise Cancelled."""
-    previous = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
-    _CANCEL.check, _CANCEL.before_build = check, before_build
-    try:
-        yield
-    finally:
-        _CANCEL.check, _CANCEL.before_build = previous
-
-
-class _Turns:
-    """The Python side of builds (the trace and the lowering, which hold the GIL) one thread at a time, the
-    most urgent first (see :func:`urgency`); a thread in its turn may build again inside it (reentrant).
-
-    Two threads tracing at once only take turns on the GIL, so both traces end late; one after the other,
-    the first one's XLA compile (which releases the GIL) overlaps the second one's trace.
-
-    An urgency level can be announced before its thread starts (:func:`announce`): until that thread
-    arrives (asks for a turn, or runs a compiled function it did not have to build) or its
-    :func:`announced` block ends, threads of a higher level wait for their first turn too.  Without it,
-    the order of two threads started together would be decided by whichever asked first."""
-
-    def __init__(self):
-        self._cond = threading.Condition(threading.RLock())
-        self._owner: Optional[int] = None
-        self._depth = 0
-        self._waiting: list = []  # (urgency, arrival) of the threads waiting for a turn
-        self._arrivals = 0
-        self._announced: Dict[int, int] = {}  # urgency level -> threads announced that have not arrived
-
-    def announce(self, level: int) -> "Announcement":
-        with self._cond:
-            self._announced[level] = self._announced.get(level, 0) + 1
-        return Announcement(self, level)
-
-    def arrive(self) -> None:
-        """This thread's announcement (if any) no longer holds the others."""
-        token = getattr(_CANCEL, "announced", None)
-        if token is not None:
-            _CANCEL.announced = None
-            token.withdraw()
-
-    def _withdraw(self, level: int) -> None:
-        with self._cond:
-            n = self._announced.get(level, 0) - 1
-            if n > 0:
-                self._announced[level] = n
-            else:
-                self._announced.pop(level, None)
-            self._cond.notify_all()
-
-    def _blocked(self, ticket) -> bool:
-        return (self._owner is not None or min(self._waiting) != ticket
-                or any(level < ticket[0] for level in self._announced))
-
-    @contextlib.contextmanager
-    def turn(self, poll: float = 0.02):
-        me = threading.get_ident()
-        with self._cond:
-            if self._owner == me:
-                self._depth += 1
-            else:
-                self._arrivals += 1
-                ticket = (getattr(_CANCEL, "urgency", 0), self._arrivals)
-                self._waiting.append(ticket)
-                self.arrive()  # this thread is in the queue now (the condition's lock is reentrant)
-                try:
-                    while self._blocked(ticket):
-                        self._cond.wait(poll)
-                        _check_cancelled()
-                finally:
-                    self._waiting.remove(ticket)
-                    self._cond.notify_all()
-                self._owner, self._depth = me, 1
-        try:
-            yield
-        finally:
-            with self._cond:
-                self._depth -= 1
-                if not self._depth:
-                    self._owner = None
-                    self._cond.notify_all()
-
-
-class Announcement:
-    """A thread of an urgency level announced before it starts (:func:`announce`); ``withdraw()`` (once,
-    any later call does nothing) ends it."""
-
-    def __init__(self, turns: _Turns, level: int):
-        self._turns, self.level = turns, level
-        self._lock = threading.Lock()
-        self._open = True
-
-    def withdraw(self) -> None:
-        with self._lock:
-            if not self._open:
-                return
-            self._open = False
-        self._turns._withdraw(self.level)
-
-
-_TURNS = _Turns()
-
-
-@contextlib.contextmanager
-def urgency(level: int):
-    """Within this block, this thread's builds take their turn to trace (see :class:`_Turns`) after those of
-    threads of a lower ``level`` that are waiting too (0 where none is set; equal levels in order of arrival)."""
-    previous = getattr(_CANCEL, "urgency", 0)
-    _CANCEL.urgency = level
-    try:
-        yield
-    finally:
-        _CANCEL.urgency = previous
-
-
-@contextlib.contextmanager
-def also_cancel_when(check: Callable[[], bool]):
-    """As :func:`cancel_when`, keeping this thread's present check (and ``before_build``) too."""
-    previous = getattr(_CANCEL, "check", None)
-    combined = check if previous is None else (lambda: previous() or check())
-    with cancel_when(combined, getattr(_CANCEL, "before_build", None)):
-        yield
-
-
-def announce(level: int) -> Announcement:
-    """Announces a thread of this urgency ``level`` that is about to start (e.g. a round's candidate, from
-    the thread that submits it): see :class:`_Turns`.  The thread runs inside ``announced(token)``; whoever
-    may drop the thread before it starts (a cancelled future) withdraws the token."""
-    return _TURNS.announce(level)
-
-
-@contextlib.contextmanager
-def announced(token: Announcement):
-    """The block of the thread announced by ``token``: the announcement ends when the thread first asks for
-    a turn or runs a compiled function it did not have to build, or at the latest when the block ends."""
-    previous = getattr(_CANCEL, "announced", None)
-    _CANCEL.announced = token
-    try:
-        yield
-    finally:
-        token.withdraw()
-        _CANCEL.announced = previous
-
-
-def check_cancelled() -> None:
-    """Raises :class:`Cancelled` where this thread's :func:`cancel_when` check says so: for a point inside a
-    function being traced (a trace takes up to seconds and holds the turn of :class:`_Turns`; once its
-    result is no longer wanted, the trace stops there and the next thread's turn begins)."""
-    _check_cancelled()
-
-
-def _check_cancelled() -> None:
-    check = getattr(_CANCEL, "check", None)
-    if check is not None and check():
-        raise Cancelled()
-
-
-def is_building(ident: int) -> bool:
-    """Whether the thread ``ident`` (``threading.get_ident()``) is building a compiled function now."""
-    return ident in _BUILDING
 
 
 def enable(folder) -> Optional[Path]:
@@ -432,6 +254,15 @@ class CachedJit:
         self._pending: Dict[str, threading.Event] = {}
         functools.update_wrapper(self, fn)
 
+    def forget(self) -> None:
+        """Drops the executables this function keeps in memory (the store on disk is untouched): its next call
+        loads or builds afresh, as in a new process."""
+        with self._lock:
+            self._memory.clear()
+            self._keys.clear()
+        self._jit = eqx.filter_jit(self._fn, compiler_options=compiler_options())
+        self._plain_jit = eqx.filter_jit(self._fn)
+
     def _jitted(self, *args, **kwargs):
         """The call through ``equinox.filter_jit`` (no store, or no faithful key)."""
         return _with_options(lambda: self._jit(*args, **kwargs), lambda: self._plain_jit(*args, **kwargs))
@@ -481,24 +312,20 @@ class CachedJit:
         # another process fails with "Function ... not found" (measured with jaxlib 0.10.2).  Two of
         # our functions can lower to the same module (e.g. a prediction for two partitions).
         flat.__name__ = f"openpbr_fit_{self._fn.__name__}_{secrets.token_hex(6)}"
-        gate = getattr(_CANCEL, "before_build", None)
-        if gate is not None:
-            gate()
-        me = threading.get_ident()
+        _threads.before_build()
         t0 = time.perf_counter()
-        _BUILDING.add(me)
         try:
-            with contextlib.nullcontext() if self._light else _TURNS.turn():
-                _check_cancelled()
-                traced = jax.jit(flat).trace(*leaves)
-                _check_cancelled()
-                lowered = traced.lower()
-            _check_cancelled()
-            with _not_into_persistent_cache():
-                compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
-                                         lowered.compile)
+            with _threads.building():
+                with _threads.turn(self._light):
+                    _threads.check_cancelled()
+                    traced = jax.jit(flat).trace(*leaves)
+                    _threads.check_cancelled()
+                    lowered = traced.lower()
+                _threads.check_cancelled()
+                with _not_into_persistent_cache():
+                    compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
+                                             lowered.compile)
         finally:
-            _BUILDING.discard(me)
             _SPANS.append((t0, time.perf_counter(), "build"))
         return _Entry(compiled, box[0])
 
@@ -555,7 +382,7 @@ class CachedJit:
         _evict(path.parent, MAX_BYTES)
 
     def __call__(self, *args, **kwargs):
-        _check_cancelled()
+        _threads.check_cancelled()
         store, key_secret = _store_in_use()
         if store is None:
             return self._jitted(*args, **kwargs)
@@ -580,7 +407,7 @@ class CachedJit:
                 outs = entry.compiled(*leaves)
         else:
             if not self._light:
-                _TURNS.arrive()
+                _threads.arrive()
             outs = entry.compiled(*leaves)
         return jax.tree_util.tree_map(lambda x: outs[x.index] if isinstance(x, _Slot) else x, entry.out_static,
                                       is_leaf=lambda x: isinstance(x, _Slot))
@@ -592,7 +419,7 @@ class CachedJit:
         if entry is None:
             return None, None
         if not self._light:
-            _TURNS.arrive()  # loaded: this thread is not about to build
+            _threads.arrive()  # loaded: this thread is not about to build
         try:
             return entry, jax.block_until_ready(entry.compiled(*leaves))
         except Exception:  # noqa: BLE001
@@ -603,8 +430,8 @@ class CachedJit:
         """Between polls of another process's build lock: this thread holds no other back, and stops when
         cancelled."""
         if not self._light:
-            _TURNS.arrive()
-        _check_cancelled()
+            _threads.arrive()
+        _threads.check_cancelled()
 
     def _signature(self, args, kwargs):
         """(treedef, static part, array leaves, key or None) of a call's arguments."""
@@ -635,7 +462,7 @@ class CachedJit:
                 if pending is None:
                     mine = self._pending[key] = threading.Event()
                     return None, mine
-            _TURNS.arrive()  # (never hold the others while waiting for one of them)
+            _threads.arrive()  # (never hold the others while waiting for one of them)
             pending.wait()  # then in memory, or (that thread was stopped) this one's to do
 
     def _release(self, key: str, mine: threading.Event) -> None:
@@ -663,28 +490,6 @@ class CachedJit:
                     self._keep(key, self._built(path, treedef, static, leaves, key, key_secret))
         finally:
             self._release(key, mine)
-
-
-def beside(fn: Callable[..., Any], *args, **kwargs):
-    """Runs ``fn(*args, **kwargs)`` in a thread of its own with this thread's :func:`cancel_when` checks,
-    :func:`urgency` and 64-bit mode (all thread-local); returns its ``concurrent.futures.Future`` (a
-    :class:`Cancelled` inside ends it quietly: the caller's own next call raises it where it matters)."""
-    check, before_build = getattr(_CANCEL, "check", None), getattr(_CANCEL, "before_build", None)
-    level = getattr(_CANCEL, "urgency", 0)
-    x64 = bool(jax.config.jax_enable_x64)
-
-    def job():
-        with cancel_when(check or (lambda: False), before_build), urgency(level), jax.enable_x64(x64):
-            try:
-                return fn(*args, **kwargs)
-            except Cancelled:
-                return None
-
-    pool = ThreadPoolExecutor(max_workers=1)
-    try:
-        return pool.submit(job)
-    finally:
-        pool.shutdown(wait=False)
 
 
 class _Slot:
@@ -737,6 +542,5 @@ def cached_jit(fn: Optional[Callable] = None, *, light: bool = False):
     return CachedJit(fn, light=light)
 
 
-__all__ = ["beside", "cached_jit", "CachedJit", "Cancelled", "cancel_when", "compiler_options", "COMPILER_OPTIONS", "jit",
-           "device_array", "is_building", "enable", "disable", "folder", "fingerprint", "spans",
-           "urgency", "announce", "announced", "Announcement", "also_cancel_when", "check_cancelled"]
+__all__ = ["cached_jit", "CachedJit", "compiler_options", "COMPILER_OPTIONS", "jit", "device_array", "enable", "disable",
+           "folder", "fingerprint", "spans"]

@@ -63,7 +63,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._disable import disabled
+from ._disable import by_rules
 from ._parameters import PARAMETERS, defaults
 from ._lobes._safe import jvp_by_partials, lerp, materialise, materialise_primal
 from ._lobes import coat as _coat
@@ -86,8 +86,8 @@ from ._lobes.microfacet import MASKINGS, alpha_from_roughness, ggx_reflection, i
 from ._lobes.thin_film import thin_film_conductor, thin_film_dielectric
 from ._lobes import transmission as _tr
 
-__all__ = ["Structure", "FULL_OPAQUE", "MASKINGS", "masking_flag", "structure_of", "evaluate_bsdf", "evaluate_emission",
-           "resolve_parameters"]
+__all__ = ["Structure", "FULL_OPAQUE", "MASKINGS", "masking_flag", "structure_of", "full_structure", "evaluate_bsdf",
+           "evaluate_emission", "resolve_parameters"]
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,8 @@ class Structure:
     boolean.  anisotropic / coat_anisotropic: non-zero roughness anisotropy.  opacity: geometry_opacity < 1.
     height_correlated: not a lobe but the masking form of every microfacet lobe and of the albedo tables behind
     the energy balance (``masking`` ``"height_correlated"``; default False, ``"separable"``: see
-    ``_lobes/microfacet.py``); it is not derived from the parameters.
+    ``_lobes/microfacet.py``); it is not derived from the parameters.  any_depth: transmission_depth is not known
+    on the host (traced parameters, :func:`full_structure`): the BTDF's tint is chosen in the traced code.
     """
 
     metal: bool = False
@@ -122,6 +123,7 @@ class Structure:
     coat_anisotropic: bool = False
     opacity: bool = False
     height_correlated: bool = False
+    any_depth: bool = False
 
     @property
     def masking(self) -> str:
@@ -159,21 +161,43 @@ _COLOURS = tuple(n for n, p in PARAMETERS.items() if p.type == "color3")
 # ----------------------------------------------------------------------------------------------------------
 
 
-def _concrete(name, value):
-    if isinstance(value, jax.core.Tracer):
-        raise TypeError(
-            f"structure_of needs concrete values, but {name!r} is traced; pass structure= explicitly "
-            "when calling evaluate_bsdf under jit/vmap/grad"
-        )
-    return np.asarray(value, dtype=np.float64)
+def _unsettled(depth: np.ndarray) -> bool:
+    """Whether a depth is neither known to be 0 nor known not to be (traced: NaN; or mixed over an array's
+    entries): the BTDF's tint is then chosen per entry in the traced code (``Structure.any_depth``)."""
+    known = np.isfinite(depth)
+    return not (bool(np.all(known & (depth == 0.0))) or bool(np.all(known & (depth != 0.0))))
+
+
+def _traced(x) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(x))
+
+
+def _concrete(name, value) -> bool:
+    if _traced(value):
+        raise TypeError(f"{name!r} is traced: the thin-walled mode decides which model is evaluated, so it must be "
+                        "a Python bool (or pass structure= explicitly)")
+    return bool(np.any(np.asarray(value)))
+
+
+def full_structure(thin_walled: bool = False) -> Structure:
+    """Every lobe of the model for the given thin-walled mode: what :func:`evaluate_bsdf` evaluates when the
+    parameters are traced (under jit, grad, jacfwd or vmap), where no lobe can be left out on the host.  Its
+    transmission tint follows ``transmission_depth`` in the traced code (``any_depth``).  Slower than a
+    material's own structure (``structure=``, the fast path); the values are the same."""
+    return Structure(metal=True, dielectric=True, specular=True, diffuse=True, subsurface=True, transmission=True,
+                     transmission_tint=True, dispersion=not thin_walled, coat=True, fuzz=True, thin_film=True,
+                     emission=True, thin_walled=bool(thin_walled), anisotropic=True, coat_anisotropic=True,
+                     opacity=True, any_depth=not thin_walled)
 
 
 def structure_of(parameters: Optional[Mapping[str, Any]] = None) -> Structure:
     """The :class:`Structure` of a material from concrete parameter values.
 
     A lobe is off when its weight is exactly 0 (all entries, for arrays of materials) or when
-    :func:`openpbr_fit._disable.disabled` lists its weight parameter.  For arrays, a lobe is on when any
-    entry needs it.
+    :func:`openpbr_fit._disable.by_rules` lists its weight parameter.  For arrays, a lobe is on when any
+    entry needs it.  A traced value (under jit, grad, jacfwd or vmap) is not known on the host: every lobe it
+    could switch on is on (all traced: :func:`full_structure`, the full model for the thin-walled mode), while
+    the concrete values still leave out what they switch off.
     """
     full = defaults()
     if parameters:
@@ -181,12 +205,14 @@ def structure_of(parameters: Optional[Mapping[str, Any]] = None) -> Structure:
         if unknown:
             raise ValueError(f"unknown parameter(s) {', '.join(sorted(unknown))}")
         full.update(parameters)
-    v = {k: _concrete(k, x) for k, x in full.items() if k in _FLOATS or k in _COLOURS}
-    thin_walled = bool(np.any(np.asarray(full["geometry_thin_walled"])))
+    # a traced value is not known here: NaN, which fires no rule and counts as non-zero (its lobe stays on)
+    v = {k: (np.full(np.shape(x), np.nan) if _traced(x) else np.asarray(x, dtype=np.float64))
+         for k, x in full.items() if k in _FLOATS or k in _COLOURS}
+    thin_walled = _concrete("geometry_thin_walled", full["geometry_thin_walled"])
 
     # Arrays whose entries differ get NaN, which fires no rule (a rule needs an exact value).
     scalar = {k: (float(v[k].flat[0]) if np.all(v[k] == v[k].flat[0]) else float("nan")) for k in _FLOATS}
-    off = disabled({k: x for k, x in scalar.items()} | {"geometry_thin_walled": thin_walled})
+    off = by_rules({k: x for k, x in scalar.items()} | {"geometry_thin_walled": thin_walled})
 
     def anynz(name):
         return name not in off and bool(np.any(v[name] != 0.0))
@@ -216,6 +242,7 @@ def structure_of(parameters: Optional[Mapping[str, Any]] = None) -> Structure:
         subsurface=subsurface,
         transmission=transmission,
         transmission_tint=bool(thin_walled or np.all(v["transmission_depth"] == 0.0)),
+        any_depth=transmission and not thin_walled and _unsettled(v["transmission_depth"]),
         dispersion=dispersion,
         coat=coat,
         fuzz=fuzz,
@@ -421,8 +448,7 @@ def _base_substrate(p, s: Structure, b, wo, wi):
                 # Multiple scattering between the microfacets of the rough interface (reflection tinted like
                 # the specular, transmission like the BTDF), as the translucent slab has no diffuse to absorb it.
                 ms = dielectric_ms_compensation(wo, wi, b.alpha, b.eta_refr, s.height_correlated)[..., None]
-                tint = p["transmission_color"] if s.transmission_tint else 1.0
-                ms_tint = jnp.where((wi[..., 2] > 0.0)[..., None], p["specular_color"], tint)
+                ms_tint = jnp.where((wi[..., 2] > 0.0)[..., None], p["specular_color"], _btdf_tint(p, s))
                 diel = diel + T[..., None] * ms_tint * ms
         diel = materialise_primal(diel)
         total = total + (1.0 - M)[..., None] * diel if s.metal else total + diel
@@ -439,6 +465,14 @@ def _film_ratio(p, plain, film):
     return film / jnp.maximum(plain, 1e-6)
 
 
+def _btdf_tint(p, s: Structure):
+    """The bulk BTDF's tint (RGB): transmission_color where transmission_depth = 0 (no interior medium), else 1;
+    decided on the host (``transmission_tint``), or per entry where the depth is not known there (``any_depth``)."""
+    if s.any_depth:
+        return jnp.where((p["transmission_depth"] == 0.0)[..., None], p["transmission_color"], 1.0)
+    return p["transmission_color"] if s.transmission_tint else jnp.ones_like(p["transmission_color"])
+
+
 def _transmission(p, s: Structure, b, wo, wi):
     """The translucent-base BTDF value f^T_spec (RGB), with its Fresnel, for wi below the surface."""
     eta_refr = b.eta_refr
@@ -448,7 +482,7 @@ def _transmission(p, s: Structure, b, wo, wi):
         lobe = _tr.thin_walled_specular_transmission(wo, wi, b.alpha_t, b.alpha_b, s.height_correlated)
         mu_o = jnp.clip(wo[..., 2], 0.0, 1.0)
         return _tr.thin_walled_transmittance(mu_o, eta_refr, p["transmission_color"]) * lobe[..., None]
-    tint = p["transmission_color"] if s.transmission_tint else jnp.ones_like(p["transmission_color"])
+    tint = _btdf_tint(p, s)
     if s.dispersion:
         etas = _tr.dispersion_iors(eta_refr, p["transmission_dispersion_scale"],
                                    p["transmission_dispersion_abbe_number"])
@@ -504,8 +538,10 @@ def evaluate_bsdf(parameters: Optional[Mapping[str, Any]], wo, wi, structure: Op
 
     parameters: mapping identifier -> python float / bool / 3-tuple / jax array (floats (...), colours
     (..., 3)); missing entries take the spec defaults.  wo, wi: (..., 3) unit vectors in the local frame
-    (n = +z).  structure: the static lobe set; derived with :func:`structure_of` when None (needs concrete
-    parameter values).  masking: ``"separable"`` (the default) or ``"height_correlated"``, the Smith
+    (n = +z).  structure: the static lobe set (the fast path: absent lobes are not traced); derived with
+    :func:`structure_of` when None, which needs concrete parameter values for that, and gives the full model
+    (:func:`full_structure`) for traced ones, so that ``jax.jacfwd(lambda p: evaluate_bsdf(p, wo, wi))(params)``
+    works as written.  masking: ``"separable"`` (the default) or ``"height_correlated"``, the Smith
     masking-shadowing form of the microfacet lobes (None: the structure's, separable unless it says otherwise).
     dtype follows wo/wi and the parameters.
     """

@@ -31,7 +31,8 @@ where ``value = f * |cos theta_i|`` is what the project's BSDF evaluates (``eval
 is the light's illuminance *on a surface facing the light* (the cosine is already part of
 ``value``), converted to ACEScg and multiplied by the image's exposure. The irradiance that the
 surface receives from light l is ``illuminance * wi.z`` (:meth:`Samples.irradiance`), to be used
-with f itself (without cosine). :func:`predicted` evaluates the right-hand side. Lights below the
+with f itself (without cosine). :func:`openpbr_fit.predicted` (the measurement model, in
+:mod:`openpbr_fit._model`; readers only read) evaluates the right-hand side. Lights below the
 horizon keep their true ``wi`` but contribute nothing; samples lit by no light are kept (they
 constrain the emission).
 
@@ -54,7 +55,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import math
 import os
 import warnings
@@ -76,7 +76,6 @@ __all__ = [
     "DropCounts",
     "SamplesMeta",
     "Samples",
-    "predicted",
     "Camera",
     "SphereGeometry",
     "PlaneGeometry",
@@ -367,23 +366,6 @@ class Samples(eqx.Module):
                                    quantum=f(self.quantum))
 
 
-def predicted(samples: Samples, value_fn: Callable, emission_fn: Callable | None = None):
-    """Right-hand side of the measurement model, (N, 3)::
-
-        sum_l value_fn(wo, wi[:, l]) * illuminance[:, l] + exposure * emission_fn(wo)
-
-    ``value_fn(wo, wi) -> (..., 3)`` is f * |cos theta_i| and must broadcast (it is called with
-    wo of shape (N, 1, 3) and wi of shape (N, L, 3)); ``emission_fn(wo) -> (..., 3)`` radiance.
-    Works with numpy or jax arrays, under jit.
-    """
-    xp = jnp if any(isinstance(a, jnp.ndarray) for a in (samples.wo, samples.wi)) else np
-    value = value_fn(samples.wo[:, None, :], samples.wi)
-    out = xp.sum(value * samples.illuminance, axis=1)
-    if emission_fn is not None:
-        out = out + samples.exposure[:, None] * emission_fn(samples.wo)
-    return out
-
-
 def _check_unit_rows(v: np.ndarray, file, key: str, tol: float) -> np.ndarray:
     length = np.linalg.norm(v, axis=-1)
     bad = np.abs(length - 1.0) > tol
@@ -619,8 +601,18 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
     color_space = top.get("color_space", "lin_ap1")
     canonical_color_space(color_space, file=json_path, key="color_space")
 
-    # camera
-    cam = top["camera"]
+    camera = _camera(r, top["camera"])
+    geometry = _geometry(r, top["geometry"], folder, json_path)
+    mask = None
+    if "mask" in top:
+        name = r.string(top["mask"], "mask", "an image path relative to the capture folder")
+        mask = _existing(_within(folder, name, r, "mask"), json_path, "mask", "a single-channel mask image")
+    images = _images(r, top["images"], folder, json_path, check_images)
+    return CaptureDescription(folder, json_path, color_space, camera, geometry, mask, images)
+
+
+def _camera(r: _Reader, cam) -> Camera:
+    """capture.json's ``camera``."""
     if isinstance(cam, dict) and "type" in cam:
         cam_type = r.choice(cam["type"], "camera.type", ("orthographic", "perspective"))
         extra = ("ortho_height",) if cam_type == "orthographic" else ("fov_y_deg",)
@@ -645,10 +637,11 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
     else:
         fov = r.number(cam["fov_y_deg"], "camera.fov_y_deg", minimum=0.0, strict_min=True, maximum=180.0,
                        strict_max=True, what="a full vertical field of view in degrees")
-    camera = Camera(cam_type, position, look_at, up, width, height, ortho_height, fov)  # type: ignore
+    return Camera(cam_type, position, look_at, up, width, height, ortho_height, fov)  # type: ignore
 
-    # geometry
-    geo = top["geometry"]
+
+def _geometry(r: _Reader, geo, folder: Path, json_path: Path) -> Geometry:
+    """capture.json's ``geometry``."""
     if not isinstance(geo, dict):
         raise r.error("geometry", f"expected a JSON object, got {_json_type(geo)}")
     if "type" not in geo:
@@ -680,15 +673,11 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
                 paths[k] = _existing(_within(folder, name, r, f"geometry.{k}"), json_path, f"geometry.{k}",
                                      "a 3-channel float image")
         geometry = MapsGeometry(paths["position"], paths["normal"], paths.get("tangent"))
+    return geometry
 
-    # mask
-    mask = None
-    if "mask" in top:
-        name = r.string(top["mask"], "mask", "an image path relative to the capture folder")
-        mask = _existing(_within(folder, name, r, "mask"), json_path, "mask", "a single-channel mask image")
 
-    # images
-    imgs = top["images"]
+def _images(r: _Reader, imgs, folder: Path, json_path: Path, check_images: bool) -> tuple[ImageEntry, ...]:
+    """capture.json's ``images``, with their lights."""
     if not isinstance(imgs, list) or not imgs:
         raise r.error("images", "expected a non-empty array of images")
     images = []
@@ -723,7 +712,7 @@ def read_capture_description(folder: Union[str, os.PathLike], *, check_images: b
                     r.vec3(lj["intensity"], f"{lkey}.intensity", "RGB radiant intensity [r, g, b], each >= 0", minimum=0.0)))
         images.append(ImageEntry(name, path, exposure, tuple(lights)))
 
-    return CaptureDescription(folder, json_path, color_space, camera, geometry, mask, tuple(images))
+    return tuple(images)
 
 
 def _within(folder: Path, name: str, r: _Reader, key: str) -> Path:
@@ -1069,6 +1058,44 @@ def check_range(samples: "Samples", dtype) -> None:
                                "exposure or the light intensities, or fit with --dtype float64)")
 
 
+def _pixel_values(values: np.ndarray, half_step: float, space: str, m: np.ndarray):
+    """(linear values, ACEScg values, their rounding bound in ACEScg) of used pixels' (P, 3) values: decoded for
+    ``srgb_texture``, and the code values' rounding decoded at each value and carried through the matrix by its
+    absolute values (see the module docstring)."""
+    lin = srgb_eotf(values) if space == "srgb_texture" else values
+    obs = lin @ m.T
+    if half_step <= 0:
+        return lin, obs, np.zeros_like(obs)
+    lo, hi = np.clip(values - half_step, 0.0, None), values + half_step
+    if space == "srgb_texture":
+        lo, hi = srgb_eotf(lo), srgb_eotf(hi)
+    return lin, obs, np.maximum(hi - lin, lin - lo) @ np.abs(m).T
+
+
+def _lights(desc: CaptureDescription, k: int, geom: PixelGeometry, idx: np.ndarray, n_l: int, m: np.ndarray):
+    """(wi (Q, L, 3), illuminance (Q, L, 3), light index (Q, L)) of image k's lights at the used pixels ``idx``:
+    local directions, and exposure x illuminance in ACEScg where the light is above the horizon (0 elsewhere and
+    for padding; padding's wi is the normal and its index -1)."""
+    entry, q = desc.images[k], idx.size
+    wi = np.zeros((q, n_l, 3))
+    wi[..., 2] = 1.0
+    ill = np.zeros((q, n_l, 3))
+    lig = np.full((q, n_l), -1, dtype=np.int32)
+    x = geom.position[idx]
+    frame = PixelGeometry(geom.hit[idx], x, geom.normal[idx], geom.tangent[idx], geom.bitangent[idx], geom.wo[idx])
+    for l_idx, light in enumerate(entry.lights):
+        wi_world, e = light_at(light, x)
+        wi_l = frame.to_local(wi_world)
+        e_acescg = (e @ m.T) * entry.exposure
+        if not np.isfinite(e_acescg).all():
+            raise CaptureError(desc.json_path, f"images[{k}].lights[{l_idx}]", "exposure x illuminance "
+                               "overflows a float64; expected a product below 1e300")
+        wi[:, l_idx] = wi_l
+        ill[:, l_idx] = np.where((wi_l[:, 2] > 0)[:, None], e_acescg, 0.0)
+        lig[:, l_idx] = l_idx
+    return wi, ill, lig
+
+
 def load_capture(folder: Union[str, os.PathLike]) -> Samples:
     """Read a capture folder into :class:`Samples` (see the module docstring for the layout).
 
@@ -1125,38 +1152,9 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
         q = idx.size
         negative += _negative_values(values[idx], entry.path, key, "used pixel values")
         values_used += values[idx].size
-        lin = values[idx]
-        if space == "srgb_texture":
-            lin = srgb_eotf(lin)
-        obs = lin @ m.T
-        # the code values' rounding, decoded at each value and carried through the matrix (module docstring)
-        if half_step > 0:
-            lo, hi = np.clip(values[idx] - half_step, 0.0, None), values[idx] + half_step
-            if space == "srgb_texture":
-                lo, hi = srgb_eotf(lo), srgb_eotf(hi)
-            quantum = np.maximum(hi - lin, lin - lo) @ np.abs(m).T
-        else:
-            quantum = np.zeros_like(obs)
-        wi = np.zeros((q, n_l, 3))
-        wi[..., 2] = 1.0
-        ill = np.zeros((q, n_l, 3))
-        lig = np.full((q, n_l), -1, dtype=np.int32)
-        x = geom.position[idx]
-        frame = PixelGeometry(geom.hit[idx], x, geom.normal[idx], geom.tangent[idx], geom.bitangent[idx],
-                              geom.wo[idx])
-        image_lit = False
-        for l_idx, light in enumerate(entry.lights):
-            wi_world, e = light_at(light, x)
-            wi_l = frame.to_local(wi_world)
-            above = wi_l[:, 2] > 0
-            e_acescg = (e @ m.T) * entry.exposure
-            if not np.isfinite(e_acescg).all():
-                raise CaptureError(desc.json_path, f"images[{k}].lights[{l_idx}]", "exposure x illuminance "
-                                   "overflows a float64; expected a product below 1e300")
-            wi[:, l_idx] = wi_l
-            ill[:, l_idx] = np.where(above[:, None], e_acescg, 0.0)
-            lig[:, l_idx] = l_idx
-            image_lit = image_lit or bool((ill[:, l_idx] > 0).any())
+        lin, obs, quantum = _pixel_values(values[idx], half_step, space, m)
+        wi, ill, lig = _lights(desc, k, geom, idx, n_l, m)
+        image_lit = bool((ill > 0).any())
         if entry.lights and q > 0 and not image_lit:
             unlit_images.append(k)
         any_lit = any_lit or image_lit

@@ -65,7 +65,7 @@ def _cmd_fit(args) -> int:
     import time
 
     from ._capture import input_files
-    from ._fit import fit
+    from ._fit import FitConfig, fit
     from ._report import is_report_folder, write_report
 
     if Path(args.output).suffix.lower() != ".json":
@@ -91,6 +91,7 @@ def _cmd_fit(args) -> int:
             args.folder, solver=args.solver, init=args.init, freeze=_parse_freeze(args.freeze), free=args.free or (),
             structure=args.structure, dtype=args.dtype, max_steps=args.max_steps, multistart=not args.no_multistart,
             max_samples=args.max_samples, weight_floor=args.weight_floor, masking=args.masking, progress=progress,
+            config=FitConfig(),
         )
         fill_text(staged_json, result.material.to_text(args.output))
         if staged_mtlx is not None:

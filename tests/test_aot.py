@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from openpbr_fit import _aot, _cache
+from openpbr_fit import _aot, _cache, _threads
 
 TRACES = []
 
@@ -223,13 +223,13 @@ def test_cancelled_before_a_call_and_between_build_stages(store):
     x = np.arange(3, dtype=np.float32)
     f = _aot.CachedJit(_traced_flag)
     TRACED.clear()
-    with _aot.cancel_when(lambda: True):
-        with pytest.raises(_aot.Cancelled):
+    with _threads.cancel_when(lambda: True):
+        with pytest.raises(_threads.Cancelled):
             f(x)
     assert TRACED == {} and list(store.glob("*.exe")) == []
     # a check that turns true while the function is traced: stopped before the lowering and compile
-    with _aot.cancel_when(lambda: TRACED.get("traced", False)):
-        with pytest.raises(_aot.Cancelled):
+    with _threads.cancel_when(lambda: TRACED.get("traced", False)):
+        with pytest.raises(_threads.Cancelled):
             f(x)
     assert TRACED == {"traced": True}
     assert list(store.glob("*.exe")) == []  # nothing half-built was stored
@@ -241,7 +241,7 @@ def test_before_build_gate_runs_before_builds_only(store):
     x = np.ones(2, dtype=np.float32)
     f = _aot.CachedJit(_traced_flag)
     gate = []
-    with _aot.cancel_when(lambda: False, before_build=lambda: gate.append(_aot.is_building(0))):
+    with _threads.cancel_when(lambda: False, before_build=lambda: gate.append(_threads.is_building(0))):
         f(x, 3.0)
         f(x, 3.0)  # a hit in memory: no build, no gate
         _aot.CachedJit(_traced_flag)(x, 3.0)  # loaded from disk: no build either
@@ -265,8 +265,8 @@ def test_prepare_builds_without_running_and_a_call_meanwhile_waits_for_it(store)
         return real_build(*args)
 
     f._build = slow_build
-    with _aot.cancel_when(lambda: False):
-        built = _aot.beside(lambda: f.prepare(a, b, 4.0))
+    with _threads.cancel_when(lambda: False):
+        built = _threads.beside(lambda: f.prepare(a, b, 4.0))
     assert started.wait(30)
     out = {}
     caller = threading.Thread(target=lambda: out.setdefault("x", f(a, b, 4.0)["x"]))
@@ -281,8 +281,8 @@ def test_prepare_builds_without_running_and_a_call_meanwhile_waits_for_it(store)
     f.prepare(a, b, 4.0)  # in memory already: nothing is built again
     _aot.CachedJit(_solve).prepare(a, b, 4.0)  # on disk already: a call would load it
     assert TRACES == [4.0]
-    with _aot.cancel_when(lambda: True):  # the thread takes the caller's checks: cancelled, quietly
-        assert _aot.beside(lambda: f.prepare(a, b, 5.0)).result(30) is None
+    with _threads.cancel_when(lambda: True):  # the thread takes the caller's checks: cancelled, quietly
+        assert _threads.beside(lambda: f.prepare(a, b, 5.0)).result(30) is None
     assert TRACES == [4.0]
 
 
@@ -394,9 +394,9 @@ def test_builds_trace_one_at_a_time_the_most_urgent_first(store):
     def build(tag, level, check=lambda: False):
         def job():
             try:
-                with _aot.cancel_when(check), _aot.urgency(level):
+                with _threads.cancel_when(check), _threads.urgency(level):
                     outs[tag] = np.asarray(f(x, tag))
-            except _aot.Cancelled:
+            except _threads.Cancelled:
                 outs[tag] = "cancelled"
         t = threading.Thread(target=job)
         t.start()
@@ -420,13 +420,13 @@ def test_builds_trace_one_at_a_time_the_most_urgent_first(store):
     for tag in "abc":
         np.testing.assert_allclose(outs[tag], 2.0 * x)
     # a thread in its turn may take it again (a build inside a build does not wait for itself)
-    with _aot._TURNS.turn():
-        with _aot._TURNS.turn():
+    with _threads._TURNS.turn():
+        with _threads._TURNS.turn():
             pass
-    assert _aot._TURNS._owner is None and not _aot._TURNS._waiting
+    assert _threads._TURNS._owner is None and not _threads._TURNS._waiting
     # beside() carries the caller's urgency into its thread
-    with _aot.urgency(7):
-        assert _aot.beside(lambda: _aot._CANCEL.urgency).result(30) == 7
+    with _threads.urgency(7):
+        assert _threads.beside(lambda: _threads._CANCEL.urgency).result(30) == 7
 
 
 def test_an_announced_urgency_holds_later_builds_until_its_thread_arrives(store):
@@ -441,7 +441,7 @@ def test_an_announced_urgency_holds_later_builds_until_its_thread_arrives(store)
 
     def build(tag, level, token=None, after=None):
         def job():
-            with _aot.urgency(level), (_aot.announced(token) if token else contextlib.nullcontext()):
+            with _threads.urgency(level), (_threads.announced(token) if token else contextlib.nullcontext()):
                 outs[tag] = np.asarray(f(x, tag))
                 if after is not None:  # the block stays open after the call
                     assert after.wait(30)
@@ -450,7 +450,7 @@ def test_an_announced_urgency_holds_later_builds_until_its_thread_arrives(store)
         return t
 
     # two candidates submitted together: the later one asks first, but the earlier one traces first
-    early, late = _aot.announce(1), _aot.announce(2)
+    early, late = _threads.announce(1), _threads.announce(2)
     b = build("late", 2, late)
     time.sleep(0.3)
     assert TRACE_LOG == []
@@ -461,7 +461,7 @@ def test_an_announced_urgency_holds_later_builds_until_its_thread_arrives(store)
                                                    ("late", "end")]
     # an announcement withdrawn before its thread starts (a cancelled future) releases the later builds
     TRACE_LOG.clear()
-    dropped = _aot.announce(1)
+    dropped = _threads.announce(1)
     c = build("after a dropped one", 2)
     time.sleep(0.3)
     assert TRACE_LOG == []
@@ -473,14 +473,14 @@ def test_an_announced_urgency_holds_later_builds_until_its_thread_arrives(store)
     TRACE_LOG.clear()
     f(x, "built before")
     TRACE_LOG.clear()
-    token, keep_open = _aot.announce(1), threading.Event()
+    token, keep_open = _threads.announce(1), threading.Event()
     d = build("built before", 1, token, after=keep_open)
     e = build("after a loaded one", 2)
     e.join(30)
     assert [x_[0] for x_ in TRACE_LOG] == ["after a loaded one"] * 2 and d.is_alive()
     keep_open.set()
     d.join(30)
-    assert not _aot._TURNS._announced and not _aot._TURNS._waiting
+    assert not _threads._TURNS._announced and not _threads._TURNS._waiting
     for tag in ("early", "late", "after a dropped one", "built before", "after a loaded one"):
         np.testing.assert_allclose(outs[tag], 2.0 * x)
 
@@ -489,18 +489,18 @@ def test_also_cancel_when_keeps_the_present_check(store):
     f = _aot.CachedJit(_held_trace)
     x = np.ones(3, dtype=np.float32)
     outer, inner = [False], [False]
-    with _aot.cancel_when(lambda: outer[0]):
-        with _aot.also_cancel_when(lambda: inner[0]):
+    with _threads.cancel_when(lambda: outer[0]):
+        with _threads.also_cancel_when(lambda: inner[0]):
             np.testing.assert_allclose(np.asarray(f(x, "both clear")), 2.0 * x)
             for flags in ((True, False), (False, True)):
                 outer[0], inner[0] = flags
-                with pytest.raises(_aot.Cancelled):
+                with pytest.raises(_threads.Cancelled):
                     f(x, "either set")
             outer[0] = inner[0] = False
         inner[0] = True  # the inner check ends with its block
         np.testing.assert_allclose(np.asarray(f(x, "outer only")), 2.0 * x)
-    with _aot.also_cancel_when(lambda: True):  # without a present check
-        with pytest.raises(_aot.Cancelled):
+    with _threads.also_cancel_when(lambda: True):  # without a present check
+        with pytest.raises(_threads.Cancelled):
             f(x, "alone")
 
 
@@ -509,7 +509,7 @@ UNWANTED = [False]
 
 def _cancels_inside(x):
     UNWANTED[0] = True  # the build is no longer wanted once its trace has begun
-    _aot.check_cancelled()
+    _threads.check_cancelled()
     return x + 1.0
 
 
@@ -517,10 +517,10 @@ def test_a_trace_stops_at_check_cancelled_and_the_next_call_builds_again(store):
     f = _aot.CachedJit(_cancels_inside)
     x = np.ones(2, dtype=np.float32)
     UNWANTED[0] = False
-    with _aot.cancel_when(lambda: UNWANTED[0]):
-        with pytest.raises(_aot.Cancelled):  # raised inside the trace, through jax, as itself
+    with _threads.cancel_when(lambda: UNWANTED[0]):
+        with pytest.raises(_threads.Cancelled):  # raised inside the trace, through jax, as itself
             f(x)
     assert not store.exists() or not list(store.glob("*.exe"))  # nothing half-built was stored
-    assert not _aot._TURNS._waiting and _aot._TURNS._owner is None  # the turn was given back
+    assert not _threads._TURNS._waiting and _threads._TURNS._owner is None  # the turn was given back
     np.testing.assert_allclose(np.asarray(f(x)), x + 1.0)  # outside the block the build completes
     assert len(list(store.glob("*.exe"))) == 1

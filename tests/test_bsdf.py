@@ -456,6 +456,47 @@ def _equations(structure):
     return count(jaxpr.jaxpr)
 
 
+def test_traced_parameters_evaluate_the_model_without_a_structure():
+    """``jax.jacfwd(lambda p: evaluate_bsdf(p, wo, wi))(params)``, the first thing a notebook user tries, works:
+    a traced value is not known on the host, so every lobe it could switch on is evaluated (all traced: the full
+    model, :func:`full_structure`), while the concrete values still leave out what they switch off.  Its
+    derivatives are those of the explicit full-structure call."""
+    from openpbr_fit import full_structure
+
+    fixed = defaults() | dict(base_metalness=0.25, transmission_weight=0.3, transmission_color=(0.9, 0.5, 0.2))
+    traced = {"coat_weight": jnp.float32(0.4), "specular_roughness": jnp.float32(0.3),
+              "transmission_depth": jnp.float32(0.5)}
+    wo = jnp.asarray([direction(35.0, 10.0), direction(60.0, 100.0)], jnp.float32)
+    wi = jnp.asarray([direction(50.0, 170.0), direction(120.0, 280.0)], jnp.float32)  # reflection, transmission
+    seen = []
+
+    def bsdf(q, structure=None):
+        if structure is None:
+            seen.append(structure_of({**fixed, **q}))
+        return evaluate_bsdf({**fixed, **q}, wo, wi, structure)
+
+    got = jax.jit(jax.jacfwd(bsdf))(traced)
+    # the traced coat weight and depth switch the coat and the per-entry tint on; the concrete zeros (fuzz, film,
+    # subsurface, dispersion) keep their lobes out
+    assert seen[0].coat and seen[0].any_depth and not (seen[0].fuzz or seen[0].thin_film or seen[0].subsurface)
+    full = jax.jit(jax.jacfwd(lambda q: bsdf(q, full_structure(False))))(traced)
+    for name in traced:
+        np.testing.assert_allclose(np.asarray(got[name]), np.asarray(full[name]), rtol=1e-5, atol=1e-8,
+                                   err_msg=name)
+    assert np.all(np.asarray(got["coat_weight"]) != 0.0)
+    # the values are the material's own (specialised) evaluation's, with the tint that transmission_depth decides
+    for depth in (0.5, 0.0):
+        q = dict(traced, transmission_depth=jnp.float32(depth))
+        concrete = {**fixed, **{k: float(v) for k, v in q.items()}}
+        np.testing.assert_allclose(np.asarray(jax.jit(bsdf)(q)), np.asarray(evaluate_bsdf(concrete, wo, wi)),
+                                   rtol=2e-6, atol=1e-8, err_msg=str(depth))
+    emitted = jax.jit(lambda lum: evaluate_emission({"emission_luminance": lum}, wo))(jnp.float32(2.0))
+    np.testing.assert_allclose(np.asarray(emitted), np.asarray(evaluate_emission({"emission_luminance": 2.0}, wo)),
+                               rtol=1e-6)
+    with pytest.raises(TypeError, match="thin-walled mode"):
+        jax.vmap(lambda t: structure_of({"geometry_thin_walled": t}))(jnp.asarray([True, False]))
+
+
 def test_static_specialisation():
     diffuse_only = structure_of(dict(specular_weight=0.0))
     assert diffuse_only == Structure(metal=False, dielectric=True, specular=False, diffuse=True)

@@ -18,6 +18,7 @@ import pytest
 
 import OpenImageIO as oiio
 
+from openpbr_fit import predicted
 from openpbr_fit._capture import (
     MERL_SCALE,
     MERL_SHAPE,
@@ -28,7 +29,6 @@ from openpbr_fit._capture import (
     load_merl,
     load_samples,
     load_table,
-    predicted,
     read_capture_description,
     rgb_to_acescg_matrix,
     srgb_eotf,

@@ -2,6 +2,7 @@
 equations equal the one-pass ones, the host-driven LM over them takes the traced LM's steps, and a fit
 refined over chunks reaches the truth."""
 
+import time
 from pathlib import Path
 
 import jax
@@ -10,9 +11,10 @@ import numpy as np
 import pytest
 
 import openpbr_fit as opf
-from openpbr_fit import _fit, _solvers
+from openpbr_fit import _solvers, fitting
 from openpbr_fit._aot import device_array
 from openpbr_fit._reparam import Partition
+from openpbr_fit.fitting import FitConfig, RefineConfig, SearchConfig
 
 PLASTIC = Path(__file__).resolve().parents[1] / "data_synthetic" / "plastic"
 FREE = ("base_color", "specular_roughness", "specular_ior")
@@ -24,17 +26,17 @@ def problem_parts():
     truth = opf.Material.load(PLASTIC / "ground_truth.json").parameters
     obs = np.asarray(samples.observed)
     arrays = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
-                  observed=obs, weight=_fit._weights(obs))
+                  observed=obs, weight=fitting.weights(obs, 0.01))
     return samples, truth, arrays
 
 
 def _setup(truth, arrays, dtype, size):
-    values = _fit._as_dtype_values(truth, dtype)
+    values = fitting.as_dtype_values(truth, dtype)
     part = Partition(FREE, {k: v for k, v in values.items() if k not in FREE})
     start = dict(values, base_color=jnp.asarray([0.3, 0.3, 0.3], dtype), specular_roughness=jnp.asarray(0.4, dtype))
     host = lambda a: jnp.asarray(np.asarray(a, dtype))  # noqa: E731
-    whole = _fit._Problem(part, opf.structure_of(truth), **{k: host(v) for k, v in arrays.items()})
-    chunks = _fit._Chunks(arrays, size, host)
+    whole = fitting.Problem(part, opf.structure_of(truth), **{k: host(v) for k, v in arrays.items()})
+    chunks = fitting.Chunks(arrays, size, host)
     return whole, chunks, part, part.pack(start, dtype=dtype)
 
 
@@ -57,14 +59,14 @@ def test_chunks_cover_every_sample_once(problem_parts):
         np.testing.assert_allclose(jtj_c, np.asarray(jtj), rtol=1e-10, atol=1e-14)
         np.testing.assert_allclose(jtr_c, np.asarray(jtr), rtol=1e-10, atol=1e-14)
         # the sandwich's middle Jᵀ diag(r²) J: JᵀJ of the chunks with their weights times |r|
-        meat_c = _fit._summed_curvature(_fit._residual_weighted(chunks.problems(part, whole.structure), rs,
-                                                                lambda a: device_array(a, np.float64)), u)[1]
+        meat_c = fitting.summed_curvature(fitting.residual_weighted(chunks.problems(part, whole.structure), rs,
+                                                                    lambda a: device_array(a, np.float64)), u)[1]
         jac = np.asarray(jax.jacfwd(lambda y: jnp.ravel(whole(y)))(u))
         np.testing.assert_allclose(meat_c, (jac * np.asarray(r)[:, None] ** 2).T @ jac, rtol=1e-9, atol=1e-14)
 
 
 def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
-    """Host-driven LM on chunk sums (``_run`` with a budget of one step per chunk, as the fitter does) and
+    """Host-driven LM on chunk sums (``lm_run`` with a budget of one step per chunk, as the fitter does) and
     the traced optimistix LM on all samples at once: the same iterates, step for step (float64)."""
     _, truth, arrays = problem_parts
     with jax.enable_x64(True):
@@ -73,7 +75,7 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
         lam0 = jnp.asarray(1e-3, jnp.float64)
 
         def normal(u):
-            return _fit._summed_normal_equations(problems, u, "lm", 100, 1e-9, 1e-10)
+            return fitting.normal_equations(problems, u, 100, 1e-9, 1e-10)
 
         m = 3 * 1000
         box = part.box(jnp.float64)
@@ -81,8 +83,8 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
         # when the relative-decrease test passes)
         for steps in (3, 6):
             u_h, cost_h, ok_h, n_h, jtj_h, _, _ = _solvers.solve_summed(normal, u0, m, steps=steps, rtol=1e-9, box=box)
-            u_t, cost_t, _, n_t, jtj_t, _, _, _ = _fit._run(whole, u0, device_array(steps, np.int32), lam0, "lm", 100,
-                                                         1e-9, 1e-10)
+            u_t, cost_t, _, n_t, jtj_t, _, _, _ = fitting.lm_run(whole, u0, device_array(steps, np.int32), lam0, "lm",
+                                                              100, 1e-9, 1e-10)
             assert n_h == int(n_t)
             np.testing.assert_allclose(np.asarray(u_h), np.asarray(u_t), rtol=1e-8, atol=1e-10)
             np.testing.assert_allclose(cost_h, float(cost_t), rtol=1e-8)
@@ -111,44 +113,43 @@ def test_solve_summed_takes_the_traced_lm_steps(problem_parts):
         np.testing.assert_array_equal(np.asarray(u_s), np.asarray(u_3))
 
 
-def test_fit_refined_over_chunks_reaches_the_truth(problem_parts, monkeypatch):
+def test_fit_refined_over_chunks_reaches_the_truth(problem_parts):
     """opf.fit on 1000 samples with a search subset of 300: the refine runs over 4 chunks of 300."""
     samples, truth, _ = problem_parts
-    monkeypatch.setattr(_fit, "SEARCH_SAMPLES", 300)
-    monkeypatch.setattr(_fit, "REFINE_BELOW", 0.0)  # always refine (noise-free data may skip it otherwise)
-    calls = []
-    original = _fit.solve_summed
-    monkeypatch.setattr(_fit, "solve_summed", lambda normal, *a, **k: calls.append(1) or original(normal, *a, **k))
-    res = opf.fit(samples, structure="dielectric", multistart=False)
-    assert calls, "the refine did not run over chunks"
+    # (refine.below 0: always refine; noise-free data may skip it otherwise)
+    config = FitConfig(search=SearchConfig(samples=300), refine=RefineConfig(below=0.0))
+    res = opf.fit(samples, structure="dielectric", multistart=False, config=config)
+    assert [label for _, _, label in res.history] == ["dielectric", "dielectric (all samples)"]
     assert res.samples_used == 1000 and res.metrics["relative_rmse"] < 1e-4
     for name in FREE:
         np.testing.assert_allclose(np.asarray(res.parameters[name]), np.asarray(truth[name]), atol=2e-3, rtol=2e-3)
 
 
-def test_prepared_solves_are_the_ones_the_solves_run(problem_parts, tmp_path, monkeypatch):
-    """``_prepare_solve`` and ``prepare_summed`` build, without running, what ``_solve_in_pieces`` and
-    ``solve_summed`` then call: the solves build nothing more (with fresh wrappers and an empty store, so
-    that nothing comes from this process's memory or an earlier run)."""
+def test_prepared_solves_are_the_ones_the_solves_run(problem_parts, tmp_path):
+    """``prepare_solve`` and ``prepare_summed`` build, without running, what ``solve_in_pieces`` and
+    ``solve_summed`` then call: the solves build nothing more (with the functions' executables dropped from memory
+    and an empty store, so that nothing comes from this process's memory or an earlier run)."""
     from openpbr_fit import _aot
 
     _, truth, arrays = problem_parts
-    for mod, name in ((_fit, "_run"), (_solvers, "_proposal"), (_solvers, "_judgement")):
-        monkeypatch.setattr(mod, name, _aot.CachedJit(getattr(mod, name)._fn))
+    for fn in (fitting.lm_run, _solvers._proposal, _solvers._judgement):
+        fn.forget()
     folder = _aot.folder()
     _aot.enable(tmp_path / "exe")
     try:
         whole, chunks, part, u0 = _setup(truth, arrays, np.float32, 1000)  # chunks of the solve's shape, as in a fit
         box = part.box(jnp.float32)
-        t0 = _aot.time.perf_counter()
-        _fit._prepare_solve(whole, u0, "lm", 100, 1e-5, 1e-6, np.float32)
-        _solvers.prepare_summed(u0, rtol=1e-5, box=box, diag_floor=_fit.REFINE_DIAG_FLOOR)
+        options = fitting.SolveOptions("lm", 100, 1e-5, 1e-6, np.float32, 8, 15)
+        diag_floor = RefineConfig().diag_floor
+        t0 = time.perf_counter()
+        fitting.prepare_solve(whole, u0, options)
+        _solvers.prepare_summed(u0, rtol=1e-5, box=box, diag_floor=diag_floor)
         assert [k for _, _, k in _aot.spans(t0)] == ["build"] * 3
-        t1 = _aot.time.perf_counter()
-        _fit._solve_in_pieces(whole, u0, 20, "lm", 100, 1e-5, 1e-6, np.float32, None, lambda _: None)
+        t1 = time.perf_counter()
+        fitting.solve_in_pieces(whole, u0, 20, "lm", options, None, lambda _: None)
         problems = chunks.problems(part, whole.structure)
-        _solvers.solve_summed(lambda u: _fit._summed_normal_equations(problems, u, "lm", 100, 1e-5, 1e-6), u0,
-                              3 * 1000, steps=3, rtol=1e-5, box=box, diag_floor=_fit.REFINE_DIAG_FLOOR)
+        _solvers.solve_summed(lambda u: fitting.normal_equations(problems, u), u0, 3 * 1000, steps=3, rtol=1e-5,
+                              box=box, diag_floor=diag_floor)
         assert [k for _, _, k in _aot.spans(t1) if k == "build"] == []
     finally:
         if folder is None:

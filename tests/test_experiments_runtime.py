@@ -1,7 +1,7 @@
 """The run-time experiments (issue #6) in their --quick mode: outputs exist, are complete and make sense.
 
 Runs ``experiments/error_vs_runtime.py`` and ``experiments/scaling.py`` (imported by path) once each,
-module-scoped, and checks their CSV/markdown/PNG outputs; README.md must be left byte for byte as it was.
+module-scoped, and checks their CSV/markdown/PNG outputs; README.md and docs/ must be left byte for byte as they were.
 """
 
 from __future__ import annotations
@@ -16,6 +16,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+
+
+def _documents():
+    """The bytes of the README and of every docs page: what a quick run must leave as it was."""
+    return {p.name: p.read_bytes() for p in [README, *sorted((ROOT / "docs").glob("*.md"))] if p.exists()}
 
 
 def _load(name: str):
@@ -39,18 +44,18 @@ def _num(row, key) -> float:
 def evr(tmp_path_factory):
     out = tmp_path_factory.mktemp("evr")
     mod = _load("error_vs_runtime")
-    before = README.read_bytes()
+    before = _documents()
     assert mod.main(["--quick", "--out", str(out)]) == 0
-    return mod, out, before, README.read_bytes()
+    return mod, out, before, _documents()
 
 
 @pytest.fixture(scope="module")
 def scaling(tmp_path_factory):
     out = tmp_path_factory.mktemp("scaling")
     mod = _load("scaling")
-    before = README.read_bytes()
+    before = _documents()
     assert mod.main(["--quick", "--out", str(out)]) == 0
-    return mod, out, before, README.read_bytes()
+    return mod, out, before, _documents()
 
 
 # ------------------------------------------------------------------------------ error against run time

@@ -2,7 +2,7 @@
 
 Both scripts are imported by path and run with ``--quick --out TMP``: the stability suite's quick cases
 must be free of NaN/Inf everywhere (BSDF, Jacobians, solve), the recovery quick run must find the clean
-materials' structure with a small image error, and neither may touch README.md.
+materials' structure with a small image error, and neither may touch README.md or docs/.
 """
 
 from __future__ import annotations
@@ -16,6 +16,11 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
+
+
+def _documents():
+    """The bytes of the README and of every docs page: what a quick run must leave as it was."""
+    return {p.name: p.read_bytes() for p in [README, *sorted((ROOT / "docs").glob("*.md"))] if p.exists()}
 
 
 def _load(name: str):
@@ -34,7 +39,7 @@ def _rows(path: Path):
 
 @pytest.fixture(scope="module")
 def readme_before():
-    return README.read_bytes() if README.exists() else None
+    return _documents()
 
 
 @pytest.fixture(scope="module")
@@ -136,4 +141,4 @@ def test_recovery_comparison_rules():
 
 
 def test_readme_unchanged(stability, recovery, readme_before):
-    assert (README.read_bytes() if README.exists() else None) == readme_before
+    assert _documents() == readme_before

@@ -100,7 +100,7 @@ def test_a_misfit_that_is_not_noise_is_reported(plastic_fit, plastic_as_metal):
     assert not plastic_fit.warnings, plastic_fit.warnings
     r = plastic_as_metal
     assert r.metrics["relative_rmse"] > 0.01 and not r.whiteness.plausible
-    from openpbr_fit._fit import MISFIT
+    from openpbr_fit.fitting import MISFIT
 
     misfit = [w for w in r.warnings if w.startswith(MISFIT)]
     assert len(misfit) == 1 and "understate the uncertainty" in misfit[0], r.warnings
@@ -110,30 +110,35 @@ def test_a_misfit_that_is_not_noise_is_reported(plastic_fit, plastic_as_metal):
 
 
 def test_misfit_warning_conditions():
-    from openpbr_fit._fit import SIGNIFICANCE, Whiteness, _misfit_warning
+    from openpbr_fit.fitting import SearchConfig, Whiteness, misfit_warning
+
+    significance = SearchConfig().significance
+
+    def warning(r, obs, white, rel, within, floor=0.01):
+        return misfit_warning(r, obs, white, rel, within, floor, significance)
 
     rng = np.random.default_rng(3)
     obs = np.concatenate([np.full((900, 3), 1.0), np.full((100, 3), 1e-4)])  # 10 % of the values dim
     smooth, noise = Whiteness(0.9, 0.001, 1.2, 5000), Whiteness(0.001, 0.002, 4.0, 5000)
     r = rng.normal(0.0, 0.05, obs.shape)
-    assert _misfit_warning(r, obs, noise, 0.05, None) is None  # noise
-    assert _misfit_warning(r, obs, smooth, 0.5 * SIGNIFICANCE, None) is None  # below the significance floor
-    assert _misfit_warning(r, obs, smooth, 0.05, 0.995) is None  # an integer image within its rounding
-    assert _misfit_warning(r, obs, None, 0.05, None) is None  # samples without neighbours cannot show it
-    assert _misfit_warning(r, obs, Whiteness(0.9, 0.001, 1.2, 50), 0.05, None) is None  # too few pairs
-    text = _misfit_warning(r, obs, smooth, 0.05, None)
+    assert warning(r, obs, noise, 0.05, None) is None  # noise
+    assert warning(r, obs, smooth, 0.5 * significance, None) is None  # below the significance floor
+    assert warning(r, obs, smooth, 0.05, 0.995) is None  # an integer image within its rounding
+    assert warning(r, obs, None, 0.05, None) is None  # samples without neighbours cannot show it
+    assert warning(r, obs, Whiteness(0.9, 0.001, 1.2, 50), 0.05, None) is None  # too few pairs
+    text = warning(r, obs, smooth, 0.05, None)
     assert text and "0.900 ± 0.001" in text and "darker than" not in text
-    assert "isolated pixels" in _misfit_warning(r, obs, Whiteness(0.0, 0.001, 40.0, 5000), 0.05, None)
+    assert "isolated pixels" in warning(r, obs, Whiteness(0.0, 0.001, 40.0, 5000), 0.05, None)
     # most of the misfit in the dim 10 % of the values: said, with its shares
     r_dim = np.where(obs < 0.01, 1.0, 0.1)  # squares: 100 x 1 against 900 x 0.01
-    text = _misfit_warning(r_dim, obs, smooth, 0.05, None)
+    text = warning(r_dim, obs, smooth, 0.05, None)
     assert "92 % of the squared residual is in the 10 % of values darker than 1 %" in text, text
     assert "--weight-floor" in text  # and what weighs them less
-    assert "darker than 5 %" in _misfit_warning(r_dim, obs, smooth, 0.05, None, floor=0.05)
+    assert "darker than 5 %" in warning(r_dim, obs, smooth, 0.05, None, floor=0.05)
 
 
 def test_the_weight_floor_is_an_option(plastic, plastic_fit, plastic_as_metal, tmp_path, capsys):
-    from openpbr_fit._fit import _weights
+    from openpbr_fit.fitting import weights as _weights
 
     obs = np.array([[0.0, 1.0, 2.0], [2.0, 3.0, 0.0]])
     np.testing.assert_allclose(_weights(obs, 0.1), 1.0 / (obs + 0.1 * obs.mean(axis=0) + 1e-6))
@@ -318,20 +323,19 @@ def test_stock_gauss_newton_runs_finite_and_says_why_it_stopped(plastic):
     assert np.isfinite(d.metrics["relative_rmse"]) and d.metrics["relative_rmse"] < 0.05
 
 
-def test_stock_solver_multistart_is_screened_by_lm_then_solved_by_it(plastic, plastic_fit, monkeypatch):
+def test_stock_solver_multistart_is_screened_by_lm_then_solved_by_it(plastic, plastic_fit):
     """With several starts, a stock solver's candidate is screened by short lm runs (each start's full
     solve took minutes), and the named solver then solves from the best start."""
-    from openpbr_fit import _fit
+    from openpbr_fit.fitting import StartsConfig
 
-    calls = []
-    original = _fit._solve_in_pieces
-    monkeypatch.setattr(_fit, "_solve_in_pieces",
-                        lambda problem, u0, steps, solver, *a, **k: calls.append((solver, steps))
-                        or original(problem, u0, steps, solver, *a, **k))
+    starts = StartsConfig()
     r = opf.fit(plastic, solver="gauss-newton", structure="dielectric")
-    screening = [c for c in calls if c[1] == _fit.SCREEN_STEPS]
-    assert len(screening) == len(_fit.ROUGHNESS_STARTS) * len(_fit.ANISOTROPY_STARTS)
-    assert {s for s, _ in screening} == {"lm"}
-    assert calls[-1][0] == "gauss-newton"  # the final solve is the named solver's
+    # every start screened (as many lm steps), the best quarter halved (twice as many more), the best solved on
+    first = r.candidates[0]
+    assert first.iterations > 3 * starts.screen_steps  # screened, halved, then the named solver's own steps
     assert r.solver == "gauss-newton" and r.metrics["relative_rmse"] < 1e-3
+    assert r.fit_section()["solver"] == "gauss-newton"
     _check_recovered(r, PLASTIC)
+    # one start only: the named solver from the start (no screening)
+    one = opf.fit(plastic, solver="gauss-newton", structure="dielectric", multistart=False, max_steps=2)
+    assert one.candidates[0].iterations <= 2

@@ -9,7 +9,7 @@ import pytest
 
 import openpbr_fit as opf
 from openpbr_fit._cli import main
-from openpbr_fit._capture import predicted
+from openpbr_fit import predicted
 from tests._scenes import sphere_scene, write_scene
 
 REFERENCE = Path(__file__).parent / "data" / "captures" / "plastic_red"

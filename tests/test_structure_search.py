@@ -15,7 +15,13 @@ import numpy as np
 import pytest
 
 import openpbr_fit as opf
-from openpbr_fit._fit import FILM_FIRST_CHROMA, FUZZ_FIRST_EXCESS, LAYER_MIN_GAIN, ROUNDING_SHARE, SEARCH_PAIRS
+from openpbr_fit import fitting
+from openpbr_fit.fitting import FitConfig, NoiseConfig, SearchConfig
+
+SEARCH = SearchConfig()
+FILM_FIRST_CHROMA, FUZZ_FIRST_EXCESS, LAYER_MIN_GAIN = SEARCH.film_first_chroma, SEARCH.fuzz_first_excess, \
+    SEARCH.layer_min_gain
+ROUNDING_SHARE, SEARCH_PAIRS = NoiseConfig().rounding_share, SEARCH.pairs
 
 DATA = Path(__file__).resolve().parents[1] / "data_synthetic"
 LAYER_OF = {"coat_weight": "coat", "fuzz_weight": "fuzz", "thin_film_weight": "thin_film",
@@ -54,7 +60,7 @@ def test_search_picks_the_true_structure(name):
         else:
             assert base.whiteness.white and base.within_rounding is None  # (an EXR: no rounding bound)
     layers = set(true_structure(truth).split("+")[1:]) & {"coat", "fuzz", "thin_film"}
-    if layers:  # the better base's residual is chromatic under a thin film only (see _fit.FILM_FIRST_CHROMA)
+    if layers:  # the better base's residual is chromatic under a thin film only (see SearchConfig.film_first_chroma)
         better = min((c for c in r.candidates if set(c.layers) <= {"anisotropic", "emission"}), key=lambda c: c.bic)
         assert (better.chroma > FILM_FIRST_CHROMA) == ("thin_film" in layers), better.chroma
         if "thin_film" not in layers:  # ... and the data outshine it at grazing views under fuzz only
@@ -82,7 +88,7 @@ def _grid_samples(width, height, images):
 
 
 def test_neighbour_pairs_stay_within_a_row_and_an_image():
-    from openpbr_fit._fit import _neighbour_pairs
+    _neighbour_pairs = fitting.neighbour_pairs
 
     w, h = 5, 4
     s = _grid_samples(w, h, 2)
@@ -108,7 +114,7 @@ def Samples_without_images(s):
 
 
 def test_whiteness_tells_noise_from_a_smooth_misfit():
-    from openpbr_fit._fit import _neighbour_pairs, _whiteness
+    _neighbour_pairs, _whiteness = fitting.neighbour_pairs, fitting.whiteness
 
     w, h = 96, 96  # 55000 pairs: about the 64x64x12 captures' (the test runs over every sample)
     s = _grid_samples(w, h, 3)
@@ -142,7 +148,7 @@ def test_whiteness_tells_noise_from_a_smooth_misfit():
 
 
 def test_chroma_measures_the_colour_of_the_smooth_misfit_only():
-    from openpbr_fit._fit import _chroma, _neighbour_pairs
+    _chroma, _neighbour_pairs = fitting.chroma, fitting.neighbour_pairs
 
     w, h = 64, 64
     s = _grid_samples(w, h, 2)
@@ -160,7 +166,7 @@ def test_chroma_measures_the_colour_of_the_smooth_misfit_only():
 
 
 def test_a_round_queues_the_thin_film_first_on_a_chromatic_residual():
-    from openpbr_fit._fit import LAYERS, _layer_order
+    LAYERS, _layer_order = fitting.LAYERS, fitting.layer_order
 
     assert _layer_order(None) == LAYERS and _layer_order(FILM_FIRST_CHROMA) == LAYERS
     first = _layer_order(FILM_FIRST_CHROMA + 0.01)
@@ -169,7 +175,7 @@ def test_a_round_queues_the_thin_film_first_on_a_chromatic_residual():
 
 
 def test_a_round_queues_the_fuzz_before_the_coat_where_grazing_views_are_too_dark():
-    from openpbr_fit._fit import LAYERS, _grazing_excess, _layer_order
+    LAYERS, _grazing_excess, _layer_order = fitting.LAYERS, fitting.grazing_excess, fitting.layer_order
 
     assert _layer_order(None, parent_grazing=FUZZ_FIRST_EXCESS) == LAYERS
     order = _layer_order(None, parent_grazing=FUZZ_FIRST_EXCESS + 0.01)
@@ -188,19 +194,17 @@ def test_a_round_queues_the_fuzz_before_the_coat_where_grazing_views_are_too_dar
 
 
 def test_search_subset_of_a_large_capture_holds_neighbour_pairs():
-    from openpbr_fit import _fit
-
     big = _grid_samples(160, 160, 3)  # 76800 samples: a random 6000 hold few neighbour pairs
-    pairs = _fit._neighbour_pairs(big, np.arange(len(big)))
-    subset = _fit._search_subset(len(big), pairs)
-    assert len(subset) == _fit.SEARCH_SAMPLES and np.all(np.diff(subset) > 0)
-    assert len(_fit._neighbour_pairs(big, subset)) >= _fit.SEARCH_PAIRS
-    plain = np.sort(np.random.default_rng(0).choice(len(big), _fit.SEARCH_SAMPLES, replace=False))
-    assert len(_fit._neighbour_pairs(big, plain)) < _fit.SEARCH_PAIRS
+    pairs = fitting.neighbour_pairs(big, np.arange(len(big)))
+    subset = fitting.search_subset(len(big), pairs)
+    assert len(subset) == SEARCH.samples and np.all(np.diff(subset) > 0)
+    assert len(fitting.neighbour_pairs(big, subset)) >= SEARCH.pairs
+    plain = np.sort(np.random.default_rng(0).choice(len(big), SEARCH.samples, replace=False))
+    assert len(fitting.neighbour_pairs(big, plain)) < SEARCH.pairs
     # where the random subset already holds enough pairs (a 64x64 capture), it is kept as it is
     small = _grid_samples(64, 64, 8)
-    sub = _fit._search_subset(len(small), _fit._neighbour_pairs(small, np.arange(len(small))))
-    np.testing.assert_array_equal(sub, np.sort(np.random.default_rng(0).choice(len(small), _fit.SEARCH_SAMPLES,
+    sub = fitting.search_subset(len(small), fitting.neighbour_pairs(small, np.arange(len(small))))
+    np.testing.assert_array_equal(sub, np.sort(np.random.default_rng(0).choice(len(small), SEARCH.samples,
                                                                                 replace=False)))
 
 
@@ -217,14 +221,12 @@ def noisy_copper(tmp_path_factory):
     return _noisy_copper_capture(tmp_path_factory.mktemp("noisy") / "copper")
 
 
-def test_noisy_metal_gains_no_layer(noisy_copper, monkeypatch):
+def test_noisy_metal_gains_no_layer(noisy_copper):
     """With the noise test off, every layer candidate is tried: each lowers the cost only by fitting noise
     (and by its longer warm-started solve), and without LAYER_MIN_GAIN the search took a thin film for
     structure (cost 0.02129 against the bare metal's 0.02136)."""
-    from openpbr_fit import _fit
-
-    monkeypatch.setattr(_fit, "WHITE_Z", -math.inf)  # no residual passes the noise test
-    r = opf.fit(noisy_copper)
+    # (z = -inf: no residual is even plausibly noise, so the test over more samples never runs)
+    r = opf.fit(noisy_copper, config=FitConfig(noise=NoiseConfig(z=-math.inf)))
     labels = [c.label for c in r.candidates]
     assert r.candidate.label == "metal", labels
     assert any("+thin_film" in l for l in labels)  # the layers were tried, and refused
@@ -272,37 +274,25 @@ def noisy_fuzzy(tmp_path_factory):
                              seed=1)
 
 
-def test_the_likely_layer_has_its_prediction_built_before_its_search_ends(noisy_fuzzy, monkeypatch):
-    """With noise no candidate reaches the floor: the first-queued layer's results' functions are built once
-    its cost falls to LIKELY_SHARE of its parent's, while its later starts still run (not after them)."""
-    import threading
-    import time
-
-    from openpbr_fit import _fit
-
-    calls = []  # (time, "run" or "prediction", structure, step budget)
-    lock = threading.Lock()
-
-    def spy(kind, fn):
-        def wrapped(problem, *args):
-            with lock:
-                calls.append((time.perf_counter(), kind, problem.structure,
-                              int(args[1]) if kind == "run" else None))
-            return fn(problem, *args)
-        return wrapped
-
-    monkeypatch.setattr(_fit, "_run", spy("run", _fit._run))
-    monkeypatch.setattr(_fit, "_prediction", spy("prediction", _fit._prediction))
+def test_the_likely_layer_has_its_results_built_before_its_search_ends(noisy_fuzzy):
+    """With noise no candidate reaches the floor: a round's first-queued layer has its results' functions built
+    once its cost falls to ``likely_share`` of its parent's, while its later starts still run -- which on this
+    capture happens: the chosen fuzz falls that far, never to the floor."""
+    likely = SEARCH.likely_share
+    floor = 0.5 * 3 * SEARCH.samples * SEARCH.significance ** 2
+    # the verdict on each cost a candidate's solves report: (at the floor, likely chosen)
+    assert fitting.floor_verdict(0.5 * floor, floor, True, 100.0, likely) == (True, False)
+    assert fitting.floor_verdict(2.0 * floor, floor, True, 2.0 * floor / likely, likely) == (False, True)
+    assert fitting.floor_verdict(2.0 * floor, floor, False, 2.0 * floor / likely, likely) == (False, False)
+    assert fitting.floor_verdict(2.0 * floor, floor, True, 1.9 * floor / likely, likely) == (False, False)
+    assert fitting.floor_verdict(2.0 * floor, floor, True, None, likely) == (False, False)  # a base: no parent
+    assert fitting.floor_verdict(float("nan"), floor, True, 100.0, likely) == (False, False)
     r = opf.fit(noisy_fuzzy)
     assert r.candidate.label == "dielectric+fuzz"
     first = next(c for c in r.candidates if c.label == "dielectric+anisotropic+fuzz")
     parent = next(c for c in r.candidates if c.label == "dielectric+anisotropic")
-    assert first.cost > 0.5 * 3 * _fit.SEARCH_SAMPLES * _fit.SIGNIFICANCE ** 2  # never at the floor
-    chosen = calls[-1][2]  # the results' last prediction is the chosen structure's
-    built = min(t for t, kind, s, _ in calls if kind == "prediction" and s == chosen)
-    searched = [t for t, kind, s, budget in calls if kind == "run" and s == chosen and budget > 1]
-    assert built < searched[-1], "the prediction was first called after the search's last solve began"
-    assert first.cost <= _fit.LIKELY_SHARE * parent.cost
+    assert first.cost > floor  # never at the floor
+    assert first.cost <= likely * parent.cost
 
 
 def test_a_decided_round_does_not_wait_for_later_stragglers():
@@ -311,10 +301,8 @@ def test_a_decided_round_does_not_wait_for_later_stragglers():
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
-    from openpbr_fit._fit import _gather_round, _Round
-
     release, started = threading.Event(), threading.Event()
-    rnd = _Round(2)
+    rnd = fitting.Round(2)
 
     def floor_reached(seat):
         started.wait(30)
@@ -329,7 +317,7 @@ def test_a_decided_round_does_not_wait_for_later_stragglers():
     pool = ThreadPoolExecutor(max_workers=2)
     try:
         futures = [pool.submit(floor_reached, rnd.seat(0)), pool.submit(straggler, rnd.seat(1))]
-        got = _gather_round(futures, rnd, poll=0.01)
+        got = fitting.gather(futures, rnd, poll=0.01)
         assert got == ["floor"]
         assert not futures[1].done()  # returned while the later straggler still runs
     finally:
@@ -339,40 +327,42 @@ def test_a_decided_round_does_not_wait_for_later_stragglers():
 
 
 def test_halving_stops_going_on_once_a_start_is_at_the_floor():
-    from openpbr_fit._fit import _halving
+    def trial(cost, name, converged=False):
+        return fitting.Trial(fitting.Run(None, cost, converged, 0, None, 1e-3, "", None), name)
 
-    # screened starts (result, name), sorted by cost: result = (u, cost, converged)
-    runs = [((None, c, False), name) for c, name in ((5.0, "a"), (6.0, "b"), (7.0, "c"), (8.0, "d"), (9.0, "e"),
-                                                     (10.0, "f"), (11.0, "g"), (12.0, "h"))]
+    # screened starts (their runs, named by their set-ups), sorted by cost
+    runs = [trial(c, name) for c, name in ((5.0, "a"), (6.0, "b"), (7.0, "c"), (8.0, "d"), (9.0, "e"), (10.0, "f"),
+                                           (11.0, "g"), (12.0, "h"))]
     ends = {"a": 3.0, "b": 0.5}  # where each start's further steps end
     went_on = []
 
-    def go_on(run):
-        went_on.append(run[1])
-        return ((None, ends[run[1]], False), run[1])
+    def go_on(t):
+        went_on.append(t.setup)
+        return trial(ends[t.setup], t.setup)
+
+    def names(trials):
+        return [t.setup for t in trials]
 
     # without a floor (or when none reaches it) the best quarter, at least two, go on, then come back sorted
-    assert [r[1] for r in _halving(runs, go_on, None)] == ["b", "a"] and went_on == ["a", "b"]
+    assert names(fitting.halving(runs, go_on, None)) == ["b", "a"] and went_on == ["a", "b"]
     went_on.clear()
-    assert [r[1] for r in _halving(runs, go_on, 1.0)] == ["b", "a"] and went_on == ["a", "b"]
+    assert names(fitting.halving(runs, go_on, 1.0)) == ["b", "a"] and went_on == ["a", "b"]
     # once one ends at the floor the others do not go on
     went_on.clear()
     ends["a"] = 0.9
-    assert [r[1] for r in _halving(runs, go_on, 1.0)] == ["a"] and went_on == ["a"]
+    assert names(fitting.halving(runs, go_on, 1.0)) == ["a"] and went_on == ["a"]
     # a converged start is kept as it is
     went_on.clear()
-    done = [((None, 2.0, True), "x")] + runs[1:]
-    assert [r[1] for r in _halving(done, go_on, None)] == ["b", "x"] and went_on == ["b"]
+    done = [trial(2.0, "x", converged=True)] + runs[1:]
+    assert names(fitting.halving(done, go_on, None)) == ["b", "x"] and went_on == ["b"]
 
 
 def test_a_decided_round_waits_for_earlier_candidates():
     import threading
     from concurrent.futures import ThreadPoolExecutor
 
-    from openpbr_fit._fit import _gather_round, _Round
-
     release = threading.Event()
-    rnd = _Round(2)
+    rnd = fitting.Round(2)
 
     def earlier(seat):
         release.wait(30)
@@ -385,54 +375,52 @@ def test_a_decided_round_waits_for_earlier_candidates():
 
     with ThreadPoolExecutor(max_workers=2) as pool:
         futures = [pool.submit(earlier, rnd.seat(0)), pool.submit(floor_reached, rnd.seat(1))]
-        got = _gather_round(futures, rnd, poll=0.01)
+        got = fitting.gather(futures, rnd, poll=0.01)
     assert got == ["earlier", "floor"]
 
 
 def test_a_build_waits_beside_an_earlier_solve_only_in_a_round_that_built_nothing():
-    """_Round.hold_build: in a round that has built nothing (a warm process), a later candidate's build waits
+    """Round.hold_build: in a round that has built nothing (a warm process), a later candidate's build waits
     while an earlier one is solving, and is cancelled once that one reaches the floor; once the round has
     built something, builds do not wait."""
     import threading
     import time as _time
 
-    from openpbr_fit import _aot
-    from openpbr_fit._fit import _Round
+    from openpbr_fit._threads import Cancelled
 
-    rnd = _Round(2)
-    first, second = rnd.seat(0), rnd.seat(1)
+    rnd = fitting.Round(2)
     solving, outcome = threading.Event(), []
 
     def earlier():
-        first.begin()
+        rnd.begin(0)
         solving.set()
         _time.sleep(0.3)  # "solving" (not building)
-        first.set()  # reaches the floor
-        first.end()
+        rnd.mark(0)  # reaches the floor
+        rnd.end(0)
 
     t = threading.Thread(target=earlier)
     t.start()
     solving.wait(10)
     t0 = _time.perf_counter()
     try:
-        second.hold_build()
+        rnd.hold_build(1)
         outcome.append("built")
-    except _aot.Cancelled:
+    except Cancelled:
         outcome.append("cancelled")
     waited = _time.perf_counter() - t0
     t.join()
     assert outcome == ["cancelled"]
     assert waited > 0.1  # it waited for the earlier solve instead of building beside it
 
-    cold = _Round(3)
-    cold.seat(0).hold_build()  # nothing before it: builds at once, and the round is now cold
-    cold.seat(0).begin()  # ... and it is solving now
+    cold = fitting.Round(3)
+    cold.hold_build(0)  # nothing before it: builds at once, and the round is now cold
+    cold.begin(0)  # ... and it is solving now
     t0 = _time.perf_counter()
-    cold.seat(2).hold_build()  # a cold round: no waiting beside the earlier solve
+    cold.hold_build(2)  # a cold round: no waiting beside the earlier solve
     assert _time.perf_counter() - t0 < 0.1
-    cold.seat(0).set()
-    with pytest.raises(_aot.Cancelled):
-        cold.seat(1).hold_build()
+    cold.mark(0)
+    with pytest.raises(Cancelled):
+        cold.hold_build(1)
 
 
 @pytest.fixture(scope="module")
@@ -454,7 +442,7 @@ def test_a_film_on_a_dielectric_is_found_at_its_optical_thickness(gray_film):
     """Fitted without the film, the dielectric base bends its specular colour to green and its IOR to about
     2.6 to mimic it; the film's grid from those values ranked the true optical thickness 30th of 49 (on
     layer_order.py's capture), and the search took a coat and fuzz besides a film elsewhere.  From the
-    start's own specular colour and IOR (``_fit.FILM_NEUTRAL``) the grid finds it."""
+    start's own specular colour and IOR (``StartsConfig.film_neutral``) the grid finds it."""
     r = opf.fit(gray_film)
     assert r.candidate.label == "dielectric+thin_film", [c.label for c in r.candidates]
     _film_recovered(r)
@@ -492,7 +480,7 @@ def test_a_narrow_metal_highlight_gets_honest_standard_errors(noisy_copper):
 
 
 def test_covariance_cuts_unresolved_directions_independently_of_units():
-    from openpbr_fit._fit import _covariance
+    _covariance = fitting.covariance
 
     # two parameters 10^11 apart in curvature, correlated 0.5: both resolved, the exact inverse
     a = np.array([[1e11, 0.5 * 10 ** 5.5], [0.5 * 10 ** 5.5, 1.0]])

@@ -1,0 +1,150 @@
+"""Fitting OpenPBR materials to BRDF samples: :func:`fit`, a pipeline of stages.
+
+Data flow: samples -> residuals -> solver -> material.  The stages, in order, one module each:
+
+* ``_data``: the options checked, the samples loaded and prepared (the search's subset, chunks of every sample,
+  the noise tests' pairs), the starting point;
+* ``_search``: the structure search -- each candidate's problem (``_problem``, ``_starts``) solved from its starts
+  (``_solve``), scored, and kept while the information criterion says the data need it; its rounds run in turn
+  or side by side (``_rounds``);
+* ``_refine``: the chosen structure refined on every sample, polished in float64 where float32 cannot resolve it;
+* ``_solution``: values tidied onto their bounds and without unneeded layers (``_tidy``), their uncertainty
+  (``_uncertainty``), the material;
+* the report: metrics, the final noise test (``_noise``), warnings, :class:`FitResult` (``_result``).
+
+Every threshold and budget is a field of :class:`FitConfig` (``_config``).  The algorithm is described in
+``docs/fitting.md``.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Callable, Mapping, Optional, Sequence
+
+import jax
+
+from .._bsdf import MASKINGS, structure_of
+from ._config import FitConfig, NoiseConfig, RefineConfig, SearchConfig, StartsConfig, UncertaintyConfig
+from ._data import WEIGHT_FLOOR, FitData, FitOptions, Log, check_options, load, origin, prepare
+from ._noise import (MISFIT, Whiteness, chroma, grazing_excess, layer_order, misfit_warning, neighbour_pairs,
+                     rounding, search_subset, whiteness)
+from ._problem import (Chunks, Problem, Step, as_dtype_values, curvature, dx_du, lm_run, normal_equations, prediction,
+                       residual_weighted, summed_curvature, summed_normal_equations, weights)
+from ._refine import Precise, ResultKernels, polish_if_unresolved, refine
+from ._result import Candidate, FitResult, compile_time, metrics
+from ._rounds import Round, Seat, SequentialRunner, ThreadedRunner, gather, runner
+from ._solve import Run, SolveOptions, Trial, halving, prepare_solve, solve_in_pieces
+from ._uncertainty import covariance
+from ._search import Search, floor_verdict
+from ._solution import Solution, solution
+from ._starts import FIXED_BY_DEFAULT, FilmGrid, ProblemSetup, Start, build_problem, layer_starts
+from ._structure import LAYER_WEIGHT, LAYERS, Key
+
+__all__ = [
+    "fit", "FitResult", "Candidate", "FitConfig", "SearchConfig", "StartsConfig", "NoiseConfig", "RefineConfig",
+    "UncertaintyConfig", "Whiteness", "MISFIT", "LAYERS", "LAYER_WEIGHT", "FIXED_BY_DEFAULT", "WEIGHT_FLOOR",
+    "build_problem", "ProblemSetup", "Start", "FilmGrid", "layer_starts", "Problem", "Chunks", "normal_equations", "weights", "as_dtype_values",
+    "whiteness", "neighbour_pairs", "search_subset", "rounding", "chroma", "grazing_excess", "layer_order",
+    "misfit_warning", "metrics",
+    # the kernels and the solve's pieces
+    "lm_run", "Step", "curvature", "prediction", "dx_du", "summed_curvature", "summed_normal_equations",
+    "residual_weighted", "solve_in_pieces", "prepare_solve", "halving", "SolveOptions", "Run", "Trial", "covariance",
+    "floor_verdict",
+    # the runners
+    "Round", "Seat", "SequentialRunner", "ThreadedRunner", "gather",
+]
+
+
+def fit(
+    data,
+    *,
+    solver: str = "lm",
+    init: Optional[Any] = None,
+    freeze: Optional[Mapping[str, Any]] = None,
+    free: Sequence[str] = (),
+    structure: str = "auto",
+    dtype: str = "float32",
+    max_steps: int = 100,
+    rtol: Optional[float] = None,
+    atol: Optional[float] = None,
+    multistart: bool = True,
+    max_samples: Optional[int] = None,
+    weight_floor: float = WEIGHT_FLOOR,
+    masking: str = MASKINGS[0],
+    progress: Optional[Callable[[str], None]] = None,
+    config: Optional[FitConfig] = None,
+) -> FitResult:
+    """Fit an OpenPBR material to ``data`` (a capture folder, MERL/table file, or :class:`~openpbr_fit.Samples`).
+
+    * ``solver``: one of ``lm`` (default), ``optx-lm``, ``gauss-newton``, ``dogleg``, ``bfgs``.
+    * ``init``: a Material, a mapping of values, or a ``.json``/``.mtlx`` path to start from.
+    * ``freeze``: ``{name: value}`` held fixed; ``free``: names to fit that would otherwise be held.
+    * ``structure``: ``"auto"`` (the search, see ``docs/fitting.md``), or a string like ``"metal+coat"`` /
+      ``"dielectric+fuzz+emission"`` to fit exactly that structure.
+    * ``dtype``: ``float32`` (fast) or ``float64``.  ``max_steps``: solver steps per start; ``rtol`` / ``atol``:
+      the solver's tolerances (None: the dtype's defaults); ``multistart``: several starts where the problem has
+      known local minima; ``max_samples``: a random subset of at most this many samples.
+    * ``weight_floor``: the share of each channel's mean added to every value's magnitude in its residual's
+      weight (default 0.01): larger weighs the dim values less.  The search's and the covariance's thresholds
+      are in units of these weighted residuals, so they move with it; the reported ``relative_rmse`` does not.
+    * ``masking``: the Smith masking-shadowing form of the model's microfacet lobes, ``"separable"`` (default)
+      or ``"height_correlated"`` (see :func:`~openpbr_fit.evaluate_bsdf`); fit with the form of the renderer
+      the material is for.
+    * ``progress``: called with a line of text as the fit goes; ``config``: the fit's thresholds and budgets
+      (:class:`FitConfig`; None: the defaults).
+    """
+    log = Log(progress)
+    cfg = config if config is not None else FitConfig()
+    o = check_options(FitOptions(solver, dtype, max_steps, rtol, atol, multistart, max_samples, weight_floor,
+                                 masking))
+    samples = load(data, o)
+    start = origin(samples, init, freeze, free)
+    with jax.enable_x64(o.dtype == "float64"):
+        d = prepare(samples, o, cfg)
+        run = runner(cfg.workers)
+        kernels = ResultKernels(d, o, cfg, run)
+        search = Search(d, start, o, cfg, log, run, kernels.prebuild)
+        try:
+            chosen = search.run(structure)
+            candidates = search.candidates()
+        except BaseException:
+            kernels.chosen.append(None)  # prebuilds still queued or running stop
+            raise
+        finally:
+            run.close()
+        key = Key.of(chosen.base, chosen.layers)
+        ready = kernels.start(search, key)  # the results' functions, built beside the refine
+        chosen, refined = refine(search, key, chosen, ready, kernels)
+        ready.result()
+        precise = Precise(d, cfg)
+        chosen, in_float64 = polish_if_unresolved(search, key, chosen, refined, precise)
+        answer = solution(search, key, chosen, precise, in_float64)
+    return report(answer, candidates, d, o, cfg, log)
+
+
+def report(answer: Solution, candidates, d: FitData, o: FitOptions, cfg: FitConfig, log: Log) -> FitResult:
+    """The :class:`FitResult` of a solution: its metrics, the final residual's noise test over every sample, and a
+    warning where the material does not reproduce the data to within their noise."""
+    obs, pred = d.observed, answer.predicted
+    overall, per_image = metrics(d.samples, obs, pred)
+    r_final = (pred - obs) * d.weights
+    white = whiteness(r_final, d.pairs_all, cfg.noise)
+    within = rounding(r_final, d.rounding_all)[0] if d.rounding_all is not None else None
+    warnings = list(answer.warnings)
+    misfit = misfit_warning(r_final, obs, white, overall["relative_rmse"], within, o.weight_floor,
+                            cfg.search.significance, cfg.noise)
+    if misfit:
+        warnings.append(misfit)
+    values = answer.material.parameters
+    best = answer.candidate
+    result = FitResult(
+        material=answer.material, structure=structure_of(values).with_masking(o.masking), candidate=best,
+        candidates=candidates, free=answer.free, frozen=answer.fitted.frozen_why, disabled=tuple(sorted(answer.off)),
+        undetermined=answer.undetermined, std_errors=answer.std, correlations=answer.correlations, metrics=overall,
+        per_image=per_image, samples_used=len(d.samples), samples_dropped=d.samples.dropped.as_dict(),
+        solver=o.solver, iterations=best.iterations, converged=best.converged,
+        wall_time=time.perf_counter() - log.t_start, compile_time=compile_time(log.compile_spans, log.t_start), history=log.history,
+        warnings=warnings, predicted=pred, samples=d.samples, whiteness=white, within_rounding=within,
+        weight_floor=o.weight_floor, config=cfg)
+    answer.material.fit = result.fit_section()
+    return result
