@@ -474,7 +474,7 @@ class CachedJit:
         """Builds and stores the executable that a call with these arguments would run, without running it,
         unless it is in memory or on disk already (a call loads it in milliseconds), being loaded or built
         now, or no store is enabled.  A call with the same key from another thread meanwhile waits for this
-        build instead of building it too.  Raises :class:`Cancelled` as a call would."""
+        build instead of building it too.  Raises :class:`openpbr_fit._threads.Cancelled` as a call would."""
         store, key_secret = _store_in_use()
         if store is None:
             return

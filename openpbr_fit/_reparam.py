@@ -30,8 +30,8 @@ The forward map and its derivatives are finite for every finite ``u`` (the deriv
 only tends to 0 far out), so values and gradients stay finite at and beyond the bounds.
 
 A :class:`Partition` splits a complete set of values into the *free* parameters, which
-the solver sees as one flat vector, and the *frozen* ones (disabled by the rules in
-:mod:`openpbr_fit._disable`, or fixed by the user).
+the solver sees as one flat vector, and the *frozen* ones (made irrelevant by the values, see
+:func:`openpbr_fit.irrelevant`, or fixed by the user).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._aot import device_array
-from ._disable import disabled as _disabled
+from ._disable import irrelevant as _irrelevant
 from ._parameters import NUMERIC_PARAMETERS, PARAMETERS, ParameterSpec
 
 MARGIN = 1e-6
@@ -175,15 +175,15 @@ class Partition(eqx.Module):
         """Partition a complete (or partial: defaults fill in) set of values.
 
         ``free``: the identifiers to vary; by default every float/color3 parameter that the
-        disable rules leave enabled.  ``fixed``: identifiers to hold at their given values
-        in any case.  Naming a disabled or non-numeric parameter in ``free`` is an error.
+        values do not make irrelevant (:func:`openpbr_fit.irrelevant`).  ``fixed``: identifiers to hold at
+        their given values in any case.  Naming a disabled or non-numeric parameter in ``free`` is an error.
         """
         full = {name: PARAMETERS[name].default for name in PARAMETERS if PARAMETERS[name].is_material_constant}
         for k, v in values.items():
             if k not in full:
                 raise ValueError(f"unknown parameter {k!r}; see `openpbr-fit params`")
             full[k] = v
-        off = _disabled({k: v for k, v in full.items() if PARAMETERS[k].type != "color3"})
+        off = _irrelevant({k: v for k, v in full.items() if PARAMETERS[k].type != "color3"})
         fixed = set(fixed)
         for k in fixed:
             if k not in PARAMETERS:
