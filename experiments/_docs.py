@@ -25,6 +25,7 @@ SECTIONS: Dict[str, str] = {
     "layer-order": "fitting.md",
     "stability": "fitting.md",
     "recovery": "fitting.md",
+    "measured": "fitting.md",
     "fit-timing": "performance.md",
     "error-vs-runtime": "performance.md",
     "scaling": "performance.md",
@@ -131,8 +132,19 @@ def _headline_error_vs_runtime() -> Optional[str]:
             "[docs/performance.md](docs/performance.md#error-against-run-time).")
 
 
+def _headline_measured() -> Optional[str]:
+    text = read_section("measured", DOCS / "fitting.md")
+    rows = _first_table(text or "")
+    if not rows:
+        return None
+    return (_table(rows) + "\n\nFits of 14 measured materials' BRDF tables (MERL, RGL-EPFL, Nielsen), judged on "
+            "directions they did not see, against Lambert + isotropic GGX fitted to the same tables; written by "
+            "`experiments/measured.py`, the table per material in "
+            "[docs/fitting.md](docs/fitting.md#measured-materials).")
+
+
 HEADLINES = {"headline-reference": _headline_reference, "headline-fit-time": _headline_fit_time,
-             "headline-error-vs-runtime": _headline_error_vs_runtime}
+             "headline-error-vs-runtime": _headline_error_vs_runtime, "headline-measured": _headline_measured}
 
 
 def write_headlines() -> List[str]:

@@ -50,10 +50,11 @@ def run(folder: Path, cache: Path, out: Path) -> dict:
     proc = subprocess.run([sys.executable, "-m", "openpbr_fit", "fit", str(folder), "-o", str(out), "--quiet"],
                           env=env, capture_output=True, text=True)
     wall = time.perf_counter() - t0
-    if proc.returncode != 0 or not out.exists():
+    if proc.returncode not in (0, 3) or not out.exists():  # (3: complete outputs of a fit that did not converge)
         raise RuntimeError(f"{folder}: fit failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
     fit = json.loads(out.read_text())["fit"]
-    return {"wall": wall, "compile": fit["compile_time_s"], "structure": fit["structure"],
+    structure = fit["structure"] + ("" if fit["converged"] else " (not converged)")
+    return {"wall": wall, "compile": fit["compile_time_s"], "structure": structure,
             "rel_rmse": fit["metrics"]["relative_rmse"], "rc": proc.returncode}
 
 
@@ -96,7 +97,7 @@ def main(argv=None):
             cold = run(folder, cache, Path(tmp) / f"{name}.json")
             warm = None if args.quick else run(folder, cache, Path(tmp) / f"{name}.json")
             truth = true_structure(gt)
-            ok = "" if cold["structure"] == truth else " (differs)"
+            ok = "" if cold["structure"].split(" ")[0] == truth else " (differs)"
             warm_text = "-" if warm is None else f"{warm['wall']:.1f} s"
             if warm is not None and (warm["structure"] != cold["structure"]
                                      or abs(warm["rel_rmse"] - cold["rel_rmse"]) > 1e-6 * max(cold["rel_rmse"], 1e-9)):
@@ -115,7 +116,7 @@ def main(argv=None):
             cache = Path(tmp) / f"noisy_{name}"
             cold = run(folder, cache, Path(tmp) / f"noisy_{name}.json")
             warm = run(folder, cache, Path(tmp) / f"noisy_{name}.json")
-            ok = "" if cold["structure"] == truth else " (differs)"
+            ok = "" if cold["structure"].split(" ")[0] == truth else " (differs)"
             noisy_rows.append(f"| {name} | {truth} | {cold['structure']}{ok} | {cold['rel_rmse']:.2e} | "
                               f"{cold['wall']:.1f} s ({cold['compile']:.1f} s) | {warm['wall']:.1f} s |")
             print(noisy_rows[-1], flush=True)

@@ -76,6 +76,19 @@ def test_search_picks_the_true_structure(name):
         assert "specular_roughness" in r.undetermined
 
 
+def test_the_sequential_runner_chooses_as_the_threaded_one():
+    """FitConfig(workers=1) runs every candidate in turn in the caller's thread: the search read without threads.
+    A round's outcome does not depend on the order its candidates end in, so it chooses the same structure and
+    the same values, to the last bit (the same compiled functions on the same inputs)."""
+    threaded = opf.fit(DATA / "fuzzy_fabric")
+    sequential = opf.fit(DATA / "fuzzy_fabric", config=FitConfig(workers=1))
+    assert sequential.candidate.label == threaded.candidate.label == "dielectric+fuzz"
+    assert sequential.parameters == threaded.parameters
+    # in turn, the round stops at the first candidate that reaches the floor: none queued after it is tried
+    rounds = [c.label for c in sequential.candidates if "fuzz" in c.label or "coat" in c.label or "film" in c.label]
+    assert rounds[-1] == "dielectric+anisotropic+fuzz", rounds
+
+
 def _grid_samples(width, height, images):
     """Samples of every pixel of ``images`` images of width x height (only their indices matter here)."""
     from openpbr_fit._capture import Samples, SamplesMeta

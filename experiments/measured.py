@@ -1,0 +1,329 @@
+"""Measured reflectance: the OpenPBR fit of BRDF tables against the simple model a user would otherwise reach for.
+
+    python experiments/measured.py [PATH ...] [--out DIR] [--limit N] [--no-docs]
+
+Every table in ``../shared/measured`` (a folder per material holding ``samples.npz`` and ``heldout.npz``), or the
+PATHs given: such folders, folders of them, ``.npz`` / ``.csv`` tables or MERL ``.binary`` files (a file without a
+held-out table beside it is judged on a random fifth of its own rows, left out of the fit).  For each material:
+
+* ``openpbr_fit.fit`` with its defaults on the samples (time included, in a fresh process per material's first
+  fit: the compile cache starts empty once for the whole run);
+* the simple model: Lambert + isotropic GGX (diffuse RGB, specular RGB, roughness; 7 parameters, no Fresnel,
+  separable Smith masking) fitted with ``scipy.optimize.least_squares`` (trust-region reflective, from three
+  roughness starts) twice, on the fitter's relative residuals and on log-compressed ones;
+* every fit judged on the held-out directions in two metrics: the linear relative RMSE the fitter reports,
+  sqrt(mean(((p - o) / (|o| + 0.01 mean|o_c|))^2)), and a log-compressed RMSE,
+  sqrt(mean((ln(p+ + s_c) - ln(o + s_c))^2)) with s_c = 0.01 mean|o_c| (p+ = max(p, 0)).
+
+Writes DIR/measured.csv, DIR/measured.md, DIR/measured.png (measured, OpenPBR and simple-model spheres under one
+light, the measured one looked up in the tables by nearest neighbour in (sqrt(theta_h), theta_d, phi_d)) and,
+without ``--no-docs``/``--limit``/PATHs, the docs section ``measured`` and the README's headline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Tuple
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+sys.path.insert(0, str(ROOT))
+
+SHARED = ROOT.parent / "shared" / "measured"
+FLOOR = 0.01
+STARTS = (0.1, 0.3, 0.6)
+
+
+@dataclass
+class Table:
+    name: str
+    samples: object
+    heldout: object
+
+
+# ------------------------------------------------------------------------------------------ the data
+
+def tables(paths: List[str]) -> List[Table]:
+    """The materials of ``paths`` (see the module); the shared set by default."""
+    import openpbr_fit as opf
+
+    roots = [Path(p) for p in paths] or [SHARED]
+    found: List[Table] = []
+    for root in roots:
+        if root.is_file():
+            samples = opf.load_samples(root)
+            rng = np.random.default_rng(0)
+            test = rng.random(len(samples)) < 0.2
+            found.append(Table(root.stem, samples.select(np.flatnonzero(~test)), samples.select(np.flatnonzero(test))))
+            continue
+        for s in sorted(root.rglob("samples.npz")):
+            held = s.with_name("heldout.npz")
+            found.append(Table(s.parent.name, opf.load_table(s),
+                               opf.load_table(held) if held.exists() else None))
+    return found
+
+
+# ------------------------------------------------------------------------------------------ metrics
+
+def _floors(obs: np.ndarray) -> np.ndarray:
+    return FLOOR * np.mean(np.abs(obs), axis=0)
+
+
+def relative_rmse(pred, obs) -> float:
+    return float(np.sqrt(np.mean(((pred - obs) / (np.abs(obs) + _floors(obs) + 1e-12)) ** 2)))
+
+
+def log_rmse(pred, obs) -> float:
+    s = _floors(obs) + 1e-12
+    return float(np.sqrt(np.mean((np.log(np.maximum(pred, 0.0) + s) - np.log(np.maximum(obs, 0.0) + s)) ** 2)))
+
+
+# ------------------------------------------------------------------------------------------ the simple model
+
+def lambert_ggx(x: np.ndarray, wo: np.ndarray, wi: np.ndarray) -> np.ndarray:
+    """f cos(theta_i) of Lambert + isotropic GGX: x = (kd rgb, ks rgb, roughness), alpha = roughness^2."""
+    kd, ks, r = x[:3], x[3:6], x[6]
+    a2 = max(r, 1e-3) ** 4
+    h = wo + wi
+    h = h / np.linalg.norm(h, axis=-1, keepdims=True)
+    ch = np.clip(h[:, 2], 1e-6, 1.0)
+    d = a2 / (math.pi * ((a2 - 1.0) * ch * ch + 1.0) ** 2)
+    co, ci = np.clip(wo[:, 2], 1e-6, 1.0), np.clip(wi[:, 2], 1e-6, 1.0)
+
+    def g1(c):
+        return 2.0 * c / (c + np.sqrt(a2 + (1.0 - a2) * c * c))
+
+    spec = d * g1(co) * g1(ci) / (4.0 * co * ci)
+    return (kd[None, :] / math.pi + ks[None, :] * spec[:, None]) * ci[:, None]
+
+
+def fit_simple(samples, residual: str) -> np.ndarray:
+    """The simple model's parameters fitted to ``samples`` on ``relative`` or ``log`` residuals."""
+    from scipy.optimize import least_squares
+
+    wo, wi = np.asarray(samples.wo, float), np.asarray(samples.wi, float)[:, 0]
+    obs = np.asarray(samples.observed, float)
+    s = _floors(obs) + 1e-12
+    w = 1.0 / (np.abs(obs) + s)
+
+    def res(x):
+        p = lambert_ggx(x, wo, wi)
+        if residual == "log":
+            return (np.log(np.maximum(p, 0.0) + s) - np.log(np.maximum(obs, 0.0) + s)).ravel()
+        return ((p - obs) * w).ravel()
+
+    albedo = np.clip(np.percentile(obs / np.maximum(wi[:, 2:3], 1e-3), 20, axis=0) * math.pi, 1e-3, 1.0)
+    best = None
+    for r in STARTS:
+        x0 = np.concatenate([albedo, np.full(3, 0.5), [r]])
+        sol = least_squares(res, x0, bounds=([0.0] * 6 + [0.01], [1.0] * 3 + [np.inf] * 3 + [1.0]), method="trf",
+                            max_nfev=200)
+        if best is None or sol.cost < best.cost:
+            best = sol
+    return best.x
+
+
+# ------------------------------------------------------------------------------------------ one material
+
+def openpbr_prediction(material, samples) -> np.ndarray:
+    import jax
+
+    import openpbr_fit as opf
+
+    with jax.enable_x64(True):
+        params = dict(material.parameters)
+        structure = opf.structure_of(params).with_masking((material.fit or {}).get("masking", "separable"))
+        fn = jax.jit(lambda wo, wi: opf.evaluate_bsdf(params, wo, wi, structure))
+        wo = np.asarray(samples.wo, float)[:, None, :]
+        wi = np.asarray(samples.wi, float)
+        value = np.asarray(fn(wo, wi))
+        pred = np.sum(value * np.asarray(samples.illuminance, float), axis=1)
+        if structure.emission:
+            pred = pred + np.asarray(samples.exposure, float)[:, None] * np.asarray(
+                opf.evaluate_emission(params, np.asarray(samples.wo, float), structure))
+    return pred
+
+
+def measure(table: Table) -> Dict[str, object]:
+    import openpbr_fit as opf
+
+    held = table.heldout
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result = opf.fit(table.samples)
+    wall = time.perf_counter() - t0
+    obs = np.asarray(held.observed, float)
+    pred = openpbr_prediction(result.material, held)
+    row: Dict[str, object] = dict(
+        material=table.name, samples=len(table.samples), heldout=len(held), structure=result.candidate.label,
+        wall_s=round(wall, 2), compile_s=round(result.compile_time, 2),
+        train_rel=result.metrics["relative_rmse"], heldout_rel=relative_rmse(pred, obs),
+        heldout_log=log_rmse(pred, obs), warnings=len(result.warnings),
+        parameters=json.dumps({k: v for k, v in result.material.non_default().items()}, default=float))
+    wo, wi = np.asarray(held.wo, float), np.asarray(held.wi, float)[:, 0]
+    for residual in ("relative", "log"):
+        t1 = time.perf_counter()
+        x = fit_simple(table.samples, residual)
+        p = lambert_ggx(x, wo, wi)
+        row[f"simple_{residual}_rel"] = relative_rmse(p, obs)
+        row[f"simple_{residual}_log"] = log_rmse(p, obs)
+        row[f"simple_{residual}_s"] = round(time.perf_counter() - t1, 2)
+        row[f"simple_{residual}_x"] = json.dumps([round(float(c), 5) for c in x])
+    row["simple_rel"] = min(row["simple_relative_rel"], row["simple_log_rel"])
+    row["simple_log"] = min(row["simple_relative_log"], row["simple_log_log"])
+    row["beats_rel"] = row["heldout_rel"] <= row["simple_rel"]
+    row["beats_log"] = row["heldout_log"] <= row["simple_log"]
+    return row, result
+
+
+# ------------------------------------------------------------------------------------------ outputs
+
+COLUMNS = ("material", "samples", "heldout", "structure", "wall_s", "compile_s", "train_rel", "heldout_rel",
+           "heldout_log", "simple_relative_rel", "simple_relative_log", "simple_log_rel", "simple_log_log",
+           "simple_rel", "simple_log", "beats_rel", "beats_log", "warnings", "simple_relative_s", "simple_log_s",
+           "simple_relative_x", "simple_log_x", "parameters")
+
+
+def summary(rows: List[dict]) -> str:
+    both = sum(bool(r["beats_rel"]) and bool(r["beats_log"]) for r in rows)
+    med = lambda k: float(np.median([r[k] for r in rows]))  # noqa: E731
+    return ("| on held-out directions | OpenPBR fit | Lambert + GGX |\n|---|---|---|\n"
+            f"| median relative RMSE | {med('heldout_rel'):.3f} | {med('simple_rel'):.3f} |\n"
+            f"| median log RMSE | {med('heldout_log'):.3f} | {med('simple_log'):.3f} |\n"
+            f"| tables where OpenPBR's error is at most the simple model's, in both | {both} of {len(rows)} | |")
+
+
+def markdown(rows: List[dict], total: float) -> str:
+    head = ("| material | chosen structure | wall (compile) | held-out rel. RMSE: OpenPBR / simple | "
+            "held-out log RMSE: OpenPBR / simple | warnings |\n|---|---|---|---|---|---|")
+    body = []
+    for r in rows:
+        mark = lambda ok: "" if ok else " ✗"  # noqa: E731
+        body.append(f"| {r['material']} | {r['structure']} | {r['wall_s']:.1f} s ({r['compile_s']:.1f} s) | "
+                    f"{r['heldout_rel']:.3f} / {r['simple_rel']:.3f}{mark(r['beats_rel'])} | "
+                    f"{r['heldout_log']:.3f} / {r['simple_log']:.3f}{mark(r['beats_log'])} | {r['warnings']} |")
+    return (summary(rows) + f"\n\nWritten by `python experiments/measured.py` ({len(rows)} tables, {total:.0f} s in "
+            "all, 2 CPU cores). Each material is fitted with `openpbr_fit.fit`'s defaults on its `samples.npz` and "
+            "judged on `heldout.npz`, directions it did not see. The simple model is Lambert + isotropic GGX "
+            "(7 parameters) fitted with scipy on the fitter's relative residuals and on log-compressed ones; the "
+            "better of the two in each metric is shown (✗: OpenPBR's error is the larger).\n\n" + head + "\n"
+            + "\n".join(body))
+
+
+def spheres(results: List[Tuple[Table, object, np.ndarray]], path: Path, size: int = 64) -> None:
+    """Measured | OpenPBR | simple model, one row per material: a sphere seen from +z under one light."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.spatial import cKDTree
+
+    import openpbr_fit as opf
+
+    light = np.array([math.sin(math.radians(40)), 0.0, math.cos(math.radians(40))])
+    ys, xs = np.mgrid[0:size, 0:size]
+    u, v = (xs + 0.5) / size * 2 - 1, 1 - (ys + 0.5) / size * 2
+    inside = u * u + v * v < 1
+    n = np.stack([u, v, np.sqrt(np.clip(1 - u * u - v * v, 0, 1))], -1)[inside]
+    t = np.cross([0.0, 1.0, 0.0], n)
+    t /= np.linalg.norm(t, axis=-1, keepdims=True)
+    b = np.cross(n, t)
+    local = lambda w: np.stack([t @ w, b @ w, n @ w], -1) if w.ndim == 1 else None  # noqa: E731
+    wo = np.stack([t[:, 2], b[:, 2], n[:, 2]], -1)
+    wi = local(light)
+    lit = (wi[:, 2] > 0) & (wo[:, 2] > 0)
+    fig, axes = plt.subplots(len(results), 3, figsize=(4.5, 1.6 * len(results)), squeeze=False)
+    for row, (table, result, x) in enumerate(results):
+        both = [table.samples] + ([table.heldout] if table.heldout is not None else [])
+        tw, ti = (np.concatenate([np.asarray(s.wo, float) for s in both]),
+                  np.concatenate([np.asarray(s.wi, float)[:, 0] for s in both]))
+        tv = np.concatenate([np.asarray(s.observed, float) for s in both])
+        tree = cKDTree(_rusinkiewicz(tw, ti))
+        _, nearest = tree.query(_rusinkiewicz(wo[lit], wi[lit]))
+        fake = opf.Samples.from_arrays(wo[lit], wi[lit], np.ones((lit.sum(), 3)))
+        values = [tv[nearest], openpbr_prediction(result.material, fake), lambert_ggx(x, wo[lit], wi[lit])]
+        scale = float(np.percentile(values[0], 99)) or 1.0
+        for col, val in enumerate(values):
+            img = np.zeros((size, size, 3))
+            block = np.zeros((inside.sum(), 3))
+            block[lit] = val / scale
+            img[inside] = block
+            axes[row, col].imshow(np.clip(img, 0, 1) ** (1 / 2.2))
+            axes[row, col].set_xticks([])
+            axes[row, col].set_yticks([])
+            if row == 0:
+                axes[row, col].set_title(("measured", "OpenPBR fit", "Lambert + GGX")[col], fontsize=7)
+        axes[row, 0].set_ylabel(table.name, fontsize=6)
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def _rusinkiewicz(wo: np.ndarray, wi: np.ndarray) -> np.ndarray:
+    """(sqrt(theta_h / (pi/2)), theta_d / (pi/2), phi_d / pi) of direction pairs (isotropic: phi_h dropped)."""
+    h = wo + wi
+    h /= np.linalg.norm(h, axis=-1, keepdims=True)
+    th = np.arccos(np.clip(h[:, 2], -1, 1))
+    ph = np.arctan2(h[:, 1], h[:, 0])
+    # wi in the frame of h: rotate by -phi_h about z, then by -theta_h about y
+    c, s = np.cos(-ph), np.sin(-ph)
+    x1, y1, z1 = c * wi[:, 0] - s * wi[:, 1], s * wi[:, 0] + c * wi[:, 1], wi[:, 2]
+    c, s = np.cos(-th), np.sin(-th)
+    x2, z2 = c * x1 + s * z1, -s * x1 + c * z1
+    td = np.arccos(np.clip(z2, -1, 1))
+    pd = np.mod(np.arctan2(y1, x2), np.pi)
+    return np.stack([np.sqrt(th / (np.pi / 2)), td / (np.pi / 2), pd / np.pi], -1)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("paths", nargs="*", help="tables, material folders or folders of them (default: ../shared/measured)")
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--limit", type=int, help="only the first N materials (no docs)")
+    ap.add_argument("--no-docs", action="store_true", help="write DIR only, leave the docs and the README alone")
+    args = ap.parse_args(argv)
+    t_all = time.perf_counter()
+    found = tables(args.paths)[:args.limit] if args.limit else tables(args.paths)
+    if not found:
+        print("no tables found", file=sys.stderr)
+        return 2
+    rows, drawn = [], []
+    for table in found:
+        row, result = measure(table)
+        rows.append(row)
+        drawn.append((table, result, np.asarray(json.loads(row["simple_relative_x"]))))
+        print(f"{row['material']:24s} {row['structure']:40s} held-out rel {row['heldout_rel']:.3f} "
+              f"(simple {row['simple_rel']:.3f}), log {row['heldout_log']:.3f} (simple {row['simple_log']:.3f}), "
+              f"{row['wall_s']:.1f} s", flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "measured.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: r[k] for k in COLUMNS})
+    text = markdown(rows, time.perf_counter() - t_all)
+    (out / "measured.md").write_text(text + "\n", encoding="utf-8")
+    spheres(drawn, out / "measured.png")
+    if not (args.no_docs or args.limit or args.paths):
+        from _docs import replace_section
+
+        replace_section("measured", text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
