@@ -145,7 +145,7 @@ def reference_errors(reference, reference_values):
 _RAND_XFAIL = pytest.mark.xfail(
     strict=False,
     reason="random materials combine every lobe (median ~4 %, p95 ~54 %): the differences by design named beside "
-    "the README's table (spec coat roughening factor 2, spec darkening K, partial-coat lerps, the GGX albedo table, "
+    "the table in docs/bsdf.md (spec coat roughening factor 2, spec darkening K, partial-coat lerps, the GGX albedo table, "
     "the film's diffuse ratio). The worst two, rand_pub_009 and rand_pub_004, have a nearly index-matched rough "
     "coat (coat_ior 1.005 / 1.091): the spec's factor 2 roughens their base lobes whatever the coat's IOR, Adobe's "
     "(1 - 1/eta_c) barely; without that roughening rand_pub_009's median falls from 124 % to 7 %",
