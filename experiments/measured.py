@@ -16,7 +16,7 @@ held-out table beside it is judged on a random fifth of its own rows, left out o
   sqrt(mean((ln(p+ + s_c) - ln(o + s_c))^2)) with s_c = 0.01 mean|o_c| (p+ = max(p, 0)).
 
 Writes DIR/measured.csv, DIR/measured.md, DIR/measured.png (measured, OpenPBR and simple-model spheres under one
-light, the measured one looked up in the tables by nearest neighbour in (sqrt(theta_h), theta_d, phi_d)) and,
+light, the measured one looked up in the tables by the nearest direction pair, as ``--report`` does) and,
 without ``--no-docs``/``--limit``/PATHs, the docs section ``measured`` and the README's headline.
 """
 
@@ -135,42 +135,33 @@ def fit_simple(samples, residual: str) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------ one material
 
-def openpbr_prediction(material, samples) -> np.ndarray:
-    import jax
+def openpbr_prediction(result, samples) -> np.ndarray:
+    """The fitted material's values of ``samples`` (one light each, unit illuminance: tables)."""
+    from openpbr_fit._report import model_values
 
-    import openpbr_fit as opf
-
-    with jax.enable_x64(True):
-        params = dict(material.parameters)
-        structure = opf.structure_of(params).with_masking((material.fit or {}).get("masking", "separable"))
-        fn = jax.jit(lambda wo, wi: opf.evaluate_bsdf(params, wo, wi, structure))
-        wo = np.asarray(samples.wo, float)[:, None, :]
-        wi = np.asarray(samples.wi, float)
-        value = np.asarray(fn(wo, wi))
-        pred = np.sum(value * np.asarray(samples.illuminance, float), axis=1)
-        if structure.emission:
-            pred = pred + np.asarray(samples.exposure, float)[:, None] * np.asarray(
-                opf.evaluate_emission(params, np.asarray(samples.wo, float), structure))
-    return pred
+    return model_values(result.parameters, result.structure, np.asarray(samples.wo, float),
+                        np.asarray(samples.wi, float)[:, 0]) * np.asarray(samples.illuminance, float)[:, 0]
 
 
-def measure(table: Table) -> Dict[str, object]:
+def measure(table: Table, options: Dict[str, object]) -> Dict[str, object]:
     import openpbr_fit as opf
 
     held = table.heldout
     t0 = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        result = opf.fit(table.samples)
+        result = opf.fit(table.samples, **options)
     wall = time.perf_counter() - t0
     obs = np.asarray(held.observed, float)
-    pred = openpbr_prediction(result.material, held)
+    pred = openpbr_prediction(result, held)
     row: Dict[str, object] = dict(
         material=table.name, samples=len(table.samples), heldout=len(held), structure=result.candidate.label,
         wall_s=round(wall, 2), compile_s=round(result.compile_time, 2),
         train_rel=result.metrics["relative_rmse"], heldout_rel=relative_rmse(pred, obs),
         heldout_log=log_rmse(pred, obs), warnings=len(result.warnings),
-        parameters=json.dumps({k: v for k, v in result.material.non_default().items()}, default=float))
+        parameters=json.dumps({k: v for k, v in result.material.non_default().items()}, default=float),
+        candidates=json.dumps([[c.label, round(c.cost, 3), c.heldout_rmse and round(c.heldout_rmse, 5),
+                                c.implausible] for c in result.candidates]))
     wo, wi = np.asarray(held.wo, float), np.asarray(held.wi, float)[:, 0]
     for residual in ("relative", "log"):
         t1 = time.perf_counter()
@@ -192,7 +183,7 @@ def measure(table: Table) -> Dict[str, object]:
 COLUMNS = ("material", "samples", "heldout", "structure", "wall_s", "compile_s", "train_rel", "heldout_rel",
            "heldout_log", "simple_relative_rel", "simple_relative_log", "simple_log_rel", "simple_log_log",
            "simple_rel", "simple_log", "beats_rel", "beats_log", "warnings", "simple_relative_s", "simple_log_s",
-           "simple_relative_x", "simple_log_x", "parameters")
+           "simple_relative_x", "simple_log_x", "parameters", "candidates")
 
 
 def summary(rows: List[dict]) -> str:
@@ -222,70 +213,50 @@ def markdown(rows: List[dict], total: float) -> str:
 
 
 def spheres(results: List[Tuple[Table, object, np.ndarray]], path: Path, size: int = 64) -> None:
-    """Measured | OpenPBR | simple model, one row per material: a sphere seen from +z under one light."""
+    """Measured | OpenPBR | simple model for each material (two materials a row): a sphere seen from +z under one
+    light at 40 degrees, the measured one looked up in the tables (see ``openpbr_fit._report``)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from scipy.spatial import cKDTree
 
-    import openpbr_fit as opf
+    from openpbr_fit._report import lookup_key, model_values, sphere_pairs
 
     light = np.array([math.sin(math.radians(40)), 0.0, math.cos(math.radians(40))])
-    ys, xs = np.mgrid[0:size, 0:size]
-    u, v = (xs + 0.5) / size * 2 - 1, 1 - (ys + 0.5) / size * 2
-    inside = u * u + v * v < 1
-    n = np.stack([u, v, np.sqrt(np.clip(1 - u * u - v * v, 0, 1))], -1)[inside]
-    t = np.cross([0.0, 1.0, 0.0], n)
-    t /= np.linalg.norm(t, axis=-1, keepdims=True)
-    b = np.cross(n, t)
-    local = lambda w: np.stack([t @ w, b @ w, n @ w], -1) if w.ndim == 1 else None  # noqa: E731
-    wo = np.stack([t[:, 2], b[:, 2], n[:, 2]], -1)
-    wi = local(light)
-    lit = (wi[:, 2] > 0) & (wo[:, 2] > 0)
-    fig, axes = plt.subplots(len(results), 3, figsize=(4.5, 1.6 * len(results)), squeeze=False)
-    for row, (table, result, x) in enumerate(results):
+    inside, wo, wi, lit = sphere_pairs(size, light)
+    rows = (len(results) + 1) // 2
+    fig, axes = plt.subplots(rows, 6, figsize=(9, 1.6 * rows), squeeze=False)
+    for k, (table, result, x) in enumerate(results):
         both = [table.samples] + ([table.heldout] if table.heldout is not None else [])
-        tw, ti = (np.concatenate([np.asarray(s.wo, float) for s in both]),
-                  np.concatenate([np.asarray(s.wi, float)[:, 0] for s in both]))
+        tw = np.concatenate([np.asarray(s.wo, float) for s in both])
+        ti = np.concatenate([np.asarray(s.wi, float)[:, 0] for s in both])
         tv = np.concatenate([np.asarray(s.observed, float) for s in both])
-        tree = cKDTree(_rusinkiewicz(tw, ti))
-        _, nearest = tree.query(_rusinkiewicz(wo[lit], wi[lit]))
-        fake = opf.Samples.from_arrays(wo[lit], wi[lit], np.ones((lit.sum(), 3)))
-        values = [tv[nearest], openpbr_prediction(result.material, fake), lambert_ggx(x, wo[lit], wi[lit])]
+        _, nearest = cKDTree(lookup_key(tw, ti)).query(lookup_key(wo[lit], wi[lit]))
+        values = [tv[nearest], model_values(result.parameters, result.structure, wo[lit], wi[lit]),
+                  lambert_ggx(x, wo[lit], wi[lit])]
         scale = float(np.percentile(values[0], 99)) or 1.0
-        for col, val in enumerate(values):
+        for j, val in enumerate(values):
+            ax = axes[k // 2, 3 * (k % 2) + j]
             img = np.zeros((size, size, 3))
-            block = np.zeros((inside.sum(), 3))
-            block[lit] = val / scale
-            img[inside] = block
-            axes[row, col].imshow(np.clip(img, 0, 1) ** (1 / 2.2))
-            axes[row, col].set_xticks([])
-            axes[row, col].set_yticks([])
-            if row == 0:
-                axes[row, col].set_title(("measured", "OpenPBR fit", "Lambert + GGX")[col], fontsize=7)
-        axes[row, 0].set_ylabel(table.name, fontsize=6)
+            disk = np.zeros((int(inside.sum()), 3))
+            disk[lit] = val / scale
+            img[inside] = disk
+            ax.imshow(np.clip(img, 0, 1) ** (1 / 2.2))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if k < 2:
+                ax.set_title(("measured", "OpenPBR fit", "Lambert + GGX")[j], fontsize=7)
+            if j == 0:
+                ax.set_ylabel(table.name, fontsize=6)
+    for k in range(len(results), 2 * rows):
+        for j in range(3):
+            axes[k // 2, 3 * (k % 2) + j].axis("off")
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     tmp.replace(path)
-
-
-def _rusinkiewicz(wo: np.ndarray, wi: np.ndarray) -> np.ndarray:
-    """(sqrt(theta_h / (pi/2)), theta_d / (pi/2), phi_d / pi) of direction pairs (isotropic: phi_h dropped)."""
-    h = wo + wi
-    h /= np.linalg.norm(h, axis=-1, keepdims=True)
-    th = np.arccos(np.clip(h[:, 2], -1, 1))
-    ph = np.arctan2(h[:, 1], h[:, 0])
-    # wi in the frame of h: rotate by -phi_h about z, then by -theta_h about y
-    c, s = np.cos(-ph), np.sin(-ph)
-    x1, y1, z1 = c * wi[:, 0] - s * wi[:, 1], s * wi[:, 0] + c * wi[:, 1], wi[:, 2]
-    c, s = np.cos(-th), np.sin(-th)
-    x2, z2 = c * x1 + s * z1, -s * x1 + c * z1
-    td = np.arccos(np.clip(z2, -1, 1))
-    pd = np.mod(np.arctan2(y1, x2), np.pi)
-    return np.stack([np.sqrt(th / (np.pi / 2)), td / (np.pi / 2), pd / np.pi], -1)
 
 
 def main(argv=None) -> int:
@@ -294,6 +265,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     ap.add_argument("--limit", type=int, help="only the first N materials (no docs)")
     ap.add_argument("--no-docs", action="store_true", help="write DIR only, leave the docs and the README alone")
+    ap.add_argument("--residual", help="openpbr_fit.fit's residual (default: its own); not the docs")
     args = ap.parse_args(argv)
     t_all = time.perf_counter()
     found = tables(args.paths)[:args.limit] if args.limit else tables(args.paths)
@@ -302,7 +274,7 @@ def main(argv=None) -> int:
         return 2
     rows, drawn = [], []
     for table in found:
-        row, result = measure(table)
+        row, result = measure(table, {} if args.residual is None else {"residual": args.residual})
         rows.append(row)
         drawn.append((table, result, np.asarray(json.loads(row["simple_relative_x"]))))
         print(f"{row['material']:24s} {row['structure']:40s} held-out rel {row['heldout_rel']:.3f} "
@@ -318,7 +290,7 @@ def main(argv=None) -> int:
     text = markdown(rows, time.perf_counter() - t_all)
     (out / "measured.md").write_text(text + "\n", encoding="utf-8")
     spheres(drawn, out / "measured.png")
-    if not (args.no_docs or args.limit or args.paths):
+    if not (args.no_docs or args.limit or args.paths or args.residual):
         from _docs import replace_section
 
         replace_section("measured", text)

@@ -77,7 +77,8 @@ def _cmd_fit(args) -> int:
         staged_json = out.file(args.output, "-o")
         staged_mtlx = out.file(args.mtlx, "--mtlx") if args.mtlx else None
         staged_report = (out.folder(args.report, "--report", is_report_folder,
-                                    "a report folder (image_NNN.png, cost_vs_time.png, report.json) or an empty one")
+                                    "a report folder (image_NNN.png or slices.png and spheres.png, cost_vs_time.png, "
+                                    "report.json) or an empty one")
                          if args.report else None)
         if not (args.no_cache or cache_disabled_by_environment()):
             enable_compilation_cache()
@@ -90,7 +91,8 @@ def _cmd_fit(args) -> int:
         result = fit(
             args.folder, solver=args.solver, init=args.init, freeze=_parse_freeze(args.freeze), free=args.free or (),
             structure=args.structure, dtype=args.dtype, max_steps=args.max_steps, multistart=not args.no_multistart,
-            max_samples=args.max_samples, weight_floor=args.weight_floor, masking=args.masking, progress=progress,
+            max_samples=args.max_samples, weight_floor=args.weight_floor, masking=args.masking,
+            residual=args.residual, progress=progress,
             config=FitConfig(),
         )
         fill_text(staged_json, result.material.to_text(args.output))
@@ -159,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace OUTPUT if it exists")
     p.set_defaults(func=_cmd_convert)
 
-    from ._fit import LAYERS, WEIGHT_FLOOR
+    from ._fit import LAYERS, RESIDUALS, WEIGHT_FLOOR
     from ._parameters import NUMERIC_PARAMETERS
     from ._solvers import SOLVERS
 
@@ -168,7 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("folder", help="capture folder with capture.json, a MERL .binary file, or a .npz/.csv table")
     p.add_argument("-o", "--output", required=True, help="fitted material JSON (with a 'fit' section)")
     p.add_argument("--mtlx", help="also write the material as MaterialX")
-    p.add_argument("--report", metavar="DIR", help="write measured/fitted/error PNGs and cost against time")
+    p.add_argument("--report", metavar="DIR", help="write measured/fitted/error PNGs per image (a table or MERL file: measured and fitted slices "
+                        "in theta_h, and spheres under three lights) and cost against time")
     p.add_argument("--solver", default="lm", choices=SOLVERS, help="least-squares solver (default: lm)")
     p.add_argument("--structure", default="auto",
                    help="'auto' (search by BIC) or e.g. 'metal+coat': a base (dielectric|metal) and layers from "
@@ -184,6 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="share of each channel's mean added to every value in its residual's weight; larger "
                         f"weighs the dim values less (default {WEIGHT_FLOOR:g})")
     _masking_option(p)
+    p.add_argument("--residual", default=RESIDUALS[0], choices=RESIDUALS,
+                   help="what the fit minimises: mixed (the mean of the relative and the log-compressed residual's "
+                        "squares), relative, or log-compressed residuals, all with the same floor; auto (the "
+                        "default): mixed for a table or MERL file, relative for a capture")
     p.add_argument("--no-multistart", action="store_true", help="a single start instead of a roughness search")
     p.add_argument("--no-cache", action="store_true",
                    help="do not use the compile cache (also: OPENPBR_FIT_NO_CACHE=1; it lives in "

@@ -37,7 +37,7 @@ the solver sees as one flat vector, and the *frozen* ones (made irrelevant by th
 from __future__ import annotations
 
 import math
-from typing import Any, Dict, Iterable, Mapping, Optional, Tuple
+from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple
 
 import equinox as eqx
 import jax
@@ -116,26 +116,47 @@ def to_unconstrained(name: str, x):
 U_LIMIT = 12.0
 """The solver keeps each entry of ``u`` within a box (see :meth:`Partition.box`): ``|u| <= U_LIMIT``
 for ``[0, 1]`` and ``[-1, 1]`` ranges and ``u >= -U_LIMIT`` for ``[0, inf)``, i.e. within ~6e-6
-of a closed bound; ``(0, inf)`` (IORs, the Abbe number) keeps x within [1e-6, 2 x the top of its
-soft range] (IOR 6), and IORs (soft range from 1) at 1 or above.  Further out the map's derivative would underflow in float32 and a parameter
+of a closed bound; ``(0, inf)`` (IORs, the Abbe number) keeps x within its norm range (an IOR 1-3;
+see :func:`u_limits`).  Further out the map's derivative would underflow in float32 and a parameter
 driven onto its bound by one long step could never come back; the last 6e-6 are closed by
 snapping."""
 
 
-def u_limits(name: str) -> Tuple[float, float]:
-    """The box of the unconstrained coordinate of parameter ``name`` (see ``U_LIMIT``)."""
+IOR_LOW = 1.02
+"""The bottom of the solver's box of an IOR whose norm range starts at 1.  At an IOR of 1 the interface's
+reflectance ((n-1)/(n+1))^2 and its derivative vanish, so a solve that reaches it never leaves (the rough
+diffuse reference capture with log-compressed residuals ended there at 2.3 % error instead of 1e-4); below
+1.02 the reflectance is under 1e-4, which the colours and weights reach as well."""
+
+RELEASED_TOP = 2.0
+"""A released parameter's box reaches this times the top of its norm range (an IOR 6; see :func:`u_limits`)."""
+
+
+def u_limits(name: str, released: bool = False) -> Tuple[float, float]:
+    """The box of the unconstrained coordinate of parameter ``name`` (see ``U_LIMIT``); ``released``: an IOR's
+    or the Abbe number's box reaches ``RELEASED_TOP`` times the top of its norm range instead of the top."""
     kind = range_kind(PARAMETERS[name])
     if kind in ("unit", "symmetric"):
         return -U_LIMIT, U_LIMIT
     if kind == "nonnegative":
         return -U_LIMIT, math.inf
-    # IORs, the Abbe number: at most twice the top of the soft range (IOR 6), so that a solve cannot
-    # run off to a dielectric of IOR 1e3 that mimics a conductor
-    # IORs (soft range from 1) stay >= 1: in reflection an IOR below 1 mirrors one above it
+    # IORs, the Abbe number: within the specification's norm range (an IOR 1-3): a solve cannot run off to a
+    # dielectric of IOR 1e3 that mimics a conductor, nor park a film's or a coat's IOR at 6 to fit another
+    # effect (measured tables, experiments/measured.py); the fit releases a base's IOR to twice that only where
+    # the held-out samples demand it (``._fit._release``), and a value that ends on a limit is warned of.
+    # IORs (norm range from 1) stay >= IOR_LOW: in reflection an IOR below 1 mirrors one above it, and at 1 the
+    # reflectance (n-1)^2/(n+1)^2 is stationary, so a solve that reaches it never leaves (see IOR_LOW)
     spec = PARAMETERS[name]
     if not spec.norm:
         return _LOG_MARGIN, 80.0
-    return (0.0 if spec.norm[0] == 1.0 else _LOG_MARGIN), math.log(2.0 * spec.norm[1])
+    return (math.log(IOR_LOW) if spec.norm[0] == 1.0 else _LOG_MARGIN), \
+        math.log((RELEASED_TOP if released else 1.0) * spec.norm[1])
+
+
+def releasable(name: str) -> bool:
+    """Whether the box of ``name`` is its norm range, narrower than its range (IORs, the Abbe number)."""
+    spec = PARAMETERS[name]
+    return range_kind(spec) == "positive" and bool(spec.norm)
 
 
 def closed_bounds(name: str) -> Tuple[Optional[float], Optional[float]]:
@@ -214,11 +235,12 @@ class Partition(eqx.Module):
             out.extend([n] if c == 1 else [f"{n}[{i}]" for i in range(c)])
         return tuple(out)
 
-    def box(self, dtype=None):
-        """(lower, upper) limits of the unconstrained vector, for solvers that project onto them."""
+    def box(self, dtype=None, released: Sequence[str] = ()):
+        """(lower, upper) limits of the unconstrained vector, for solvers that project onto them; ``released``:
+        parameters whose box is the released one (see :func:`u_limits`)."""
         lo, hi = [], []
         for n in self.free:
-            a, b = u_limits(n)
+            a, b = u_limits(n, n in released)
             lo += [a] * PARAMETERS[n].channels
             hi += [b] * PARAMETERS[n].channels
         dtype = jnp.result_type(float) if dtype is None else dtype

@@ -181,6 +181,9 @@ class NormalLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         options = options or {}
         delta, y_try, chol_ok = lm_proposal(y, state.jtj, state.jtr, state.lam, options.get("box"), self.max_step)
         first = ~jnp.isfinite(state.cost)
+        # the first step evaluates at y itself, even outside the box: a one-step run is an evaluation at any u
+        # (the fit's released parameters are evaluated beyond the box its compiled solves were built with)
+        delta, y_try = jnp.where(first, jnp.zeros_like(delta), delta), jnp.where(first, y, y_try)
         # One forward-mode pass gives the trial residual and its Jacobian; on a rejected step the
         # Jacobian is wasted, which is rare with Nielsen's damping and keeps a single trace.
         r_try, cost_try, jtj_try, jtr_try, aux_try = _normal_equations(fn, y_try, args)
@@ -307,7 +310,8 @@ def solve_summed(normal: Callable, y0, m: int, *, steps: int, rtol: Optional[flo
     while not done and n < steps:
         first = device_array(n == 0)
         delta, y_try, chol_ok = _proposal(y, jtj, jtr, lam, box, solver.max_step, diag_floor)
-        # the first step is an evaluation at y0 itself (Jᵀr = 0 there: no step), unless the box moved it
+        if n == 0:  # the first step is an evaluation at y0 itself, as in the compiled solver
+            delta, y_try = jnp.zeros_like(delta), y
         known = (at_y0 if n == 0 and at_y0 is not None and np.array_equal(np.asarray(y_try), np.asarray(y0))
                  else None)
         cost_try, jtj_try, jtr_try = (device_array(x, dtype) for x in (known if known is not None else normal(y_try)))

@@ -146,7 +146,8 @@ def test_the_weight_floor_is_an_option(plastic, plastic_fit, plastic_as_metal, t
     r = opf.fit(plastic, structure="dielectric", multistart=False, weight_floor=0.1)
     assert r.metrics["relative_rmse"] <= 1e-4
     _check_recovered(r, PLASTIC)
-    assert "+ 0.1 mean" in r.fit_section()["residual"] and "+ 0.01 mean" in plastic_fit.fit_section()["residual"]
+    assert " 0.1 mean|obs_c|" in r.fit_section()["residual"]
+    assert " 0.01 mean|obs_c|" in plastic_fit.fit_section()["residual"]
     # the solve minimised the new weights' cost: under them its prediction beats the default floor's
     m = opf.fit(plastic, structure="metal", multistart=False, weight_floor=0.1)
     obs = np.asarray(m.samples.observed, dtype=float)

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from openpbr_fit import NUMERIC_PARAMETERS, PARAMETERS, Partition, to_constrained, to_unconstrained
-from openpbr_fit._reparam import near_bound, range_kind
+from openpbr_fit._reparam import IOR_LOW, RELEASED_TOP, U_LIMIT, near_bound, range_kind
 
 KINDS = {}
 for _n in NUMERIC_PARAMETERS:
@@ -127,6 +127,13 @@ def test_box_keeps_the_map_alive_and_the_solver_inside_it():
     assert float(lo[i]) == -U_LIMIT and float(hi[i]) == U_LIMIT
     j = labels.index("emission_luminance")  # [0, inf): only the lower side is boxed
     assert float(lo[j]) == -U_LIMIT and not np.isfinite(float(hi[j]))
+    k = labels.index("thin_film_ior")  # an IOR: within its norm range [1, 3], off the stationary IOR 1
+    np.testing.assert_allclose([float(to_constrained("thin_film_ior", b[k])) for b in (lo, hi)], [IOR_LOW, 3.0],
+                               rtol=1e-6)
+    # released (where the held-out samples demand it): twice the norm range's top
+    hi_released = part.box(jnp.float32, released=("thin_film_ior",))[1]
+    assert float(to_constrained("thin_film_ior", hi_released[k])) == pytest.approx(RELEASED_TOP * 3.0, rel=1e-6)
+    assert float(hi_released[i]) == U_LIMIT  # nothing else moves
     # inside the box the float32 derivative of the map is still far from underflow
     g = jax.grad(lambda u: to_constrained("coat_weight", u))(jnp.float32(U_LIMIT))
     assert 1e-7 < float(g) < 1e-4

@@ -50,15 +50,19 @@ def test_search_picks_the_true_structure(name):
     assert r.metrics["relative_rmse"] <= NOISY.get(name, 2e-4)
     # what is left is noise, rounding or below the significance floor: no misfit is reported
     assert not any("misfit" in w for w in r.warnings), r.warnings
-    if name in NOISY:
-        # the dielectric base fits to the noise (noisy) or to the 8-bit rounding (srgb_png): no layer is tried
+    if name == "noisy":
+        # the dielectric base fits to the noise: no layer is tried
         assert sorted(labels) == ["dielectric+anisotropic", "metal+anisotropic"], labels
         base = next(c for c in r.candidates if c.base == "dielectric")
-        assert base.ends_search
-        if name == "srgb_png":
-            assert base.within_rounding >= ROUNDING_SHARE and base.rounding_excess <= LAYER_MIN_GAIN
-        else:
-            assert base.whiteness.white and base.within_rounding is None  # (an EXR: no rounding bound)
+        assert base.ends_search and base.whiteness.white and base.within_rounding is None  # (an EXR: no bound)
+    if name == "srgb_png":
+        # the dielectric base fits to the 8-bit rounding; fitted without the two held-out images, it reproduces
+        # 98.9 % of all twelve images' values within their rounding (99.4 % when fitted on all twelve), short of
+        # the 99 % that ends the search, so the layers are tried, and none earns its place
+        base = next(c for c in r.candidates if c.base == "dielectric")
+        assert base.within_rounding >= ROUNDING_SHARE - 0.005 and base.rounding_excess <= LAYER_MIN_GAIN
+        assert all(c.heldout_cost >= (1 - SEARCH.heldout_gain) * base.heldout_cost for c in r.candidates
+                   if c.layers != base.layers and c.base == "dielectric"), labels
     layers = set(true_structure(truth).split("+")[1:]) & {"coat", "fuzz", "thin_film"}
     if layers:  # the better base's residual is chromatic under a thin film only (see SearchConfig.film_first_chroma)
         better = min((c for c in r.candidates if set(c.layers) <= {"anisotropic", "emission"}), key=lambda c: c.bic)
@@ -114,10 +118,12 @@ def test_neighbour_pairs_stay_within_a_row_and_an_image():
     assert np.all(np.abs(row_a - row_b) + np.abs(col_a - col_b) == 1)  # 4-neighbours only
     assert len(pairs) == 2 * ((w - 1) * h + w * (h - 1))  # and all of them, once
     assert len({tuple(sorted(p)) for p in pairs.tolist()}) == len(pairs)
-    # a sample without its neighbour in the selection has no pair; data without images have none
+    # a sample without its neighbour in the selection has no pair; data without images pair each sample with its
+    # two nearest in direction space (fitting.direction_pairs; test_selection.py)
     assert len(_neighbour_pairs(s, sel[::2])) < len(pairs) // 2
     table = Samples_without_images(s)
-    assert _neighbour_pairs(table, np.arange(len(table))) is None
+    table_pairs = _neighbour_pairs(table, np.arange(len(table)))
+    np.testing.assert_array_equal(table_pairs, fitting.direction_pairs(np.asarray(table.wo), np.asarray(table.wi)[:, 0]))
 
 
 def Samples_without_images(s):

@@ -8,6 +8,8 @@ Data flow: samples -> residuals -> solver -> material.  The stages, in order, on
   (``_solve``), scored, and kept while the information criterion says the data need it; its rounds run in turn
   or side by side (``_rounds``);
 * ``_refine``: the chosen structure refined on every sample, polished in float64 where float32 cannot resolve it;
+  ``_release``: a base's IOR on the top of its norm range solved again beyond it, kept where the held-out
+  samples demand it;
 * ``_solution``: values tidied onto their bounds and without unneeded layers (``_tidy``), their uncertainty
   (``_uncertainty``), the material;
 * the report: metrics, the final noise test (``_noise``), warnings, :class:`FitResult` (``_result``).
@@ -22,34 +24,43 @@ import time
 from typing import Any, Callable, Mapping, Optional, Sequence
 
 import jax
+import numpy as np
 
 from .._bsdf import MASKINGS, structure_of
 from ._config import FitConfig, NoiseConfig, RefineConfig, SearchConfig, StartsConfig, UncertaintyConfig
-from ._data import WEIGHT_FLOOR, FitData, FitOptions, Log, check_options, load, origin, prepare
-from ._noise import (MISFIT, Whiteness, chroma, grazing_excess, layer_order, misfit_warning, neighbour_pairs,
-                     rounding, search_subset, whiteness)
-from ._problem import (Chunks, Problem, Step, as_dtype_values, curvature, dx_du, lm_run, normal_equations, prediction,
-                       residual_weighted, summed_curvature, summed_normal_equations, weights)
+from ._data import (WEIGHT_FLOOR, FitData, FitOptions, Log, Split, check_options, load, origin, prepare, resolved,
+                    split)
+from ._noise import (MISFIT, Whiteness, chroma, direction_pairs, grazing_excess, layer_order, misfit_warning,
+                     neighbour_pairs, rounding, search_subset, whiteness)
+from ._plausible import layer_problem, warnings_for
+from ._problem import (RESIDUALS, Chunks, Problem, Step, as_dtype_values, curvature, dx_du, floors, lm_run,
+                       normal_equations, prediction, residual_of, residual_weighted, summed_curvature,
+                       summed_normal_equations, weights)
 from ._refine import Precise, ResultKernels, polish_if_unresolved, refine
+from ._release import on_norm_top, release
 from ._result import Candidate, FitResult, compile_time, metrics
 from ._rounds import Round, Seat, SequentialRunner, ThreadedRunner, gather, runner
-from ._solve import Run, SolveOptions, Trial, halving, prepare_solve, solve_in_pieces
-from ._uncertainty import covariance
 from ._search import Search, floor_verdict
 from ._solution import Solution, solution
+from ._solve import Run, SolveOptions, Trial, halving, prepare_solve, solve_in_pieces
 from ._starts import FIXED_BY_DEFAULT, FilmGrid, ProblemSetup, Start, build_problem, layer_starts
 from ._structure import LAYER_WEIGHT, LAYERS, Key
+from ._uncertainty import covariance
 
 __all__ = [
+    # the fit, its result and its settings
     "fit", "FitResult", "Candidate", "FitConfig", "SearchConfig", "StartsConfig", "NoiseConfig", "RefineConfig",
-    "UncertaintyConfig", "Whiteness", "MISFIT", "LAYERS", "LAYER_WEIGHT", "FIXED_BY_DEFAULT", "WEIGHT_FLOOR",
-    "build_problem", "ProblemSetup", "Start", "FilmGrid", "layer_starts", "Problem", "Chunks", "normal_equations", "weights", "as_dtype_values",
-    "whiteness", "neighbour_pairs", "search_subset", "rounding", "chroma", "grazing_excess", "layer_order",
-    "misfit_warning", "metrics",
+    "UncertaintyConfig", "WEIGHT_FLOOR", "RESIDUALS", "MISFIT", "LAYERS", "LAYER_WEIGHT", "FIXED_BY_DEFAULT",
+    # the data and the problem
+    "split", "Split", "build_problem", "ProblemSetup", "Start", "FilmGrid", "layer_starts", "Problem", "Chunks",
+    "normal_equations", "weights", "floors", "residual_of", "as_dtype_values",
+    # the noise tests, the order of a round, the checks of a layer, the report's measures
+    "whiteness", "Whiteness", "neighbour_pairs", "direction_pairs", "search_subset", "rounding", "chroma",
+    "grazing_excess", "layer_order", "misfit_warning", "layer_problem", "warnings_for", "metrics",
     # the kernels and the solve's pieces
     "lm_run", "Step", "curvature", "prediction", "dx_du", "summed_curvature", "summed_normal_equations",
     "residual_weighted", "solve_in_pieces", "prepare_solve", "halving", "SolveOptions", "Run", "Trial", "covariance",
-    "floor_verdict",
+    "floor_verdict", "release", "on_norm_top",
     # the runners
     "Round", "Seat", "SequentialRunner", "ThreadedRunner", "gather",
 ]
@@ -71,6 +82,7 @@ def fit(
     max_samples: Optional[int] = None,
     weight_floor: float = WEIGHT_FLOOR,
     masking: str = MASKINGS[0],
+    residual: str = RESIDUALS[0],
     progress: Optional[Callable[[str], None]] = None,
     config: Optional[FitConfig] = None,
 ) -> FitResult:
@@ -90,17 +102,23 @@ def fit(
     * ``masking``: the Smith masking-shadowing form of the model's microfacet lobes, ``"separable"`` (default)
       or ``"height_correlated"`` (see :func:`~openpbr_fit.evaluate_bsdf`); fit with the form of the renderer
       the material is for.
+    * ``residual``: what the fit minimises: ``"mixed"`` (its square is the mean of the relative and the
+      log-compressed residual's squares), ``"relative"`` or ``"log"``-compressed residuals, all with the same
+      floor; ``"auto"`` (default): mixed for tables and MERL files, relative for captures (see
+      ``docs/fitting.md``, where measured tables chose it).
     * ``progress``: called with a line of text as the fit goes; ``config``: the fit's thresholds and budgets
       (:class:`FitConfig`; None: the defaults).
     """
     log = Log(progress)
     cfg = config if config is not None else FitConfig()
     o = check_options(FitOptions(solver, dtype, max_steps, rtol, atol, multistart, max_samples, weight_floor,
-                                 masking))
+                                 masking, residual))
     samples = load(data, o)
-    start = origin(samples, init, freeze, free)
+    o = resolved(o, samples)  # residual="auto": mixed for tables, relative for captures
+    parts = split(samples, cfg)  # the samples held out of every solve, to judge the candidates
+    start = origin(parts.training, init, freeze, free)
     with jax.enable_x64(o.dtype == "float64"):
-        d = prepare(samples, o, cfg)
+        d = prepare(parts.training, o, cfg, parts.heldout)
         run = runner(cfg.workers)
         kernels = ResultKernels(d, o, cfg, run)
         search = Search(d, start, o, cfg, log, run, kernels.prebuild)
@@ -115,24 +133,34 @@ def fit(
         key = Key.of(chosen.base, chosen.layers)
         ready = kernels.start(search, key)  # the results' functions, built beside the refine
         chosen, refined = refine(search, key, chosen, ready, kernels)
+        chosen = release(search, key, chosen)  # a base's IOR beyond its norm range where the data demand it
+        refined = refined or bool(chosen.released)  # (its JᵀJ is then over every sample)
         ready.result()
         precise = Precise(d, cfg)
         chosen, in_float64 = polish_if_unresolved(search, key, chosen, refined, precise)
         answer = solution(search, key, chosen, precise, in_float64)
-    return report(answer, candidates, d, o, cfg, log)
+    return report(answer, candidates, d, parts, samples, o, cfg, log)
 
 
-def report(answer: Solution, candidates, d: FitData, o: FitOptions, cfg: FitConfig, log: Log) -> FitResult:
-    """The :class:`FitResult` of a solution: its metrics, the final residual's noise test over every sample, and a
-    warning where the material does not reproduce the data to within their noise."""
-    obs, pred = d.observed, answer.predicted
-    overall, per_image = metrics(d.samples, obs, pred)
-    r_final = (pred - obs) * d.weights
+def report(answer: Solution, candidates, d: FitData, parts: Split, samples, o: FitOptions, cfg: FitConfig,
+           log: Log) -> FitResult:
+    """The :class:`FitResult` of a solution: its metrics over every sample and over the held-out ones, the final
+    residual's noise test over the training samples, and a warning where the material does not reproduce the
+    data to within their noise."""
+    pred = np.zeros((len(samples), 3))
+    pred[parts.train_index] = answer.predicted
+    if d.heldout is not None:
+        pred[parts.heldout_index] = answer.heldout_predicted
+    overall, per_image = metrics(samples, np.asarray(samples.observed, dtype=float), pred)
+    if d.heldout is not None:
+        overall["heldout"] = metrics(d.heldout.samples, d.heldout.observed, answer.heldout_predicted)[0]
+    obs = d.observed
+    r_final = d.residual(answer.predicted)
     white = whiteness(r_final, d.pairs_all, cfg.noise)
     within = rounding(r_final, d.rounding_all)[0] if d.rounding_all is not None else None
     warnings = list(answer.warnings)
     misfit = misfit_warning(r_final, obs, white, overall["relative_rmse"], within, o.weight_floor,
-                            cfg.search.significance, cfg.noise)
+                            cfg.search.significance, cfg.noise, images=samples.meta.source == "capture")
     if misfit:
         warnings.append(misfit)
     values = answer.material.parameters
@@ -141,10 +169,10 @@ def report(answer: Solution, candidates, d: FitData, o: FitOptions, cfg: FitConf
         material=answer.material, structure=structure_of(values).with_masking(o.masking), candidate=best,
         candidates=candidates, free=answer.free, frozen=answer.fitted.frozen_why, disabled=tuple(sorted(answer.off)),
         undetermined=answer.undetermined, std_errors=answer.std, correlations=answer.correlations, metrics=overall,
-        per_image=per_image, samples_used=len(d.samples), samples_dropped=d.samples.dropped.as_dict(),
+        per_image=per_image, samples_used=len(samples), samples_dropped=samples.dropped.as_dict(),
         solver=o.solver, iterations=best.iterations, converged=best.converged,
         wall_time=time.perf_counter() - log.t_start, compile_time=compile_time(log.compile_spans, log.t_start), history=log.history,
-        warnings=warnings, predicted=pred, samples=d.samples, whiteness=white, within_rounding=within,
-        weight_floor=o.weight_floor, config=cfg)
+        warnings=warnings, predicted=pred, samples=samples, whiteness=white, within_rounding=within,
+        weight_floor=o.weight_floor, residual=o.residual, config=cfg)
     answer.material.fit = result.fit_section()
     return result

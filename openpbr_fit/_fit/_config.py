@@ -46,6 +46,14 @@ class SearchConfig:
     """A round queues the fuzz before the coat on a parent this much too dark at grazing views (layer_order.py)."""
     grazing_view_cos: float = 0.5
     """Samples seen at more than 60 degrees from the normal (cos below this) are the grazing views."""
+    heldout_share: float = 0.2
+    """This share of the samples is held out of every solve, to judge the candidates (measured.py): whole images of
+    a capture with 5 or more (every fifth, from the third), else samples at random."""
+    heldout_gain: float = 0.02
+    """A layer is kept only where it lowers the held-out cost by this fraction, and one whose removal raises it by
+    less is removed (measured.py, reference_captures.py)."""
+    heldout_min: int = 200
+    """No samples are held out of data with fewer than this many held-out or four times as many training samples."""
 
 
 def _film_thicknesses() -> Tuple[float, ...]:
@@ -115,6 +123,10 @@ class RefineConfig:
     """float64 LM steps, at most, of a float32 fit whose JtJ leaves a direction unresolved."""
     progress_steps: int = 15
     """A long solve runs in pieces of this many steps, with a progress line after each."""
+    release: Tuple[str, ...] = ("specular_ior",)
+    """Parameters that, ending on the top of their norm range, are solved again with the released box (twice that
+    top) and kept there only where the held-out cost falls by ``SearchConfig.heldout_gain`` (measured.py:
+    metals and glossy paints measured as dielectrics); layers' IORs stay in their norm range."""
 
 
 @dataclass(frozen=True)

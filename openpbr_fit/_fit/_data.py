@@ -11,8 +11,9 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -25,10 +26,11 @@ from .._parameters import PARAMETERS, defaults
 from .._solvers import SOLVERS
 from ._config import FitConfig
 from ._noise import neighbour_pairs, search_subset
-from ._problem import Chunks, weights
+from ._problem import RESIDUALS, Chunks, floor_columns, floors, residual_of, weights
 from ._starts import Estimates, estimates
 
-__all__ = ["WEIGHT_FLOOR", "FitOptions", "Origin", "FitData", "Log", "check_options", "origin", "prepare", "load"]
+__all__ = ["WEIGHT_FLOOR", "FitOptions", "Origin", "FitData", "HeldOut", "Split", "Log", "check_options", "origin",
+           "prepare", "load", "split"]
 
 WEIGHT_FLOOR = 0.01
 """The default ``weight_floor`` (see :mod:`._problem`); the reported ``relative_rmse`` always uses 1 %."""
@@ -47,6 +49,7 @@ class FitOptions:
     max_samples: Optional[int] = None
     weight_floor: float = WEIGHT_FLOOR
     masking: str = MASKINGS[0]
+    residual: str = RESIDUALS[0]
 
     @property
     def jdt(self):
@@ -79,6 +82,8 @@ def check_options(o: FitOptions) -> FitOptions:
         masking_flag(o.masking)
     except ValueError as e:
         raise ValueError(f"{e} (--masking)") from None
+    if o.residual not in RESIDUALS:
+        raise ValueError(f"residual (--residual) {o.residual!r}: expected one of {', '.join(RESIDUALS)}")
     for option, value in (("max_steps (--max-steps)", o.max_steps), ("max_samples (--max-samples)", o.max_samples)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
             raise ValueError(f"{option} {value!r}: expected a positive integer")
@@ -117,6 +122,30 @@ def origin(samples: Samples, init, freeze: Optional[Mapping[str, Any]], free: Se
 
 
 @dataclass
+class HeldOut:
+    """Samples held out of every solve, as chunks of the search subset's shape (so that a candidate's compiled
+    solve evaluates them: its cost at u, one step of budget 1 per chunk), and their residuals' host data."""
+
+    def __init__(self, samples: Samples, o: FitOptions, size: int, host: Callable, floors_of: np.ndarray):
+        self.samples = samples
+        self.observed = np.asarray(samples.observed, dtype=float)
+        # the training samples' floors (per channel), so that the residuals are those the fit minimises
+        self.weights = 1.0 / (np.abs(self.observed) + floors_of)
+        self.floor_columns = floor_columns(np.broadcast_to(floors_of, self.observed.shape), o.residual)
+        columns = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
+                       observed=self.observed, weight=self.weights, **self.floor_columns)
+        self.chunks = Chunks({k: np.asarray(a) for k, a in columns.items()}, size, host, pad=True)
+        self.m = int(self.observed.size)
+        # the noise and rounding tests run over these samples too (the residual of data no solve saw)
+        self.pairs = neighbour_pairs(samples, np.arange(len(samples)))
+        quantum = np.asarray(samples.quantum, dtype=float)
+        self.rounding = quantum * self.weights if np.any(quantum > 0) else None
+
+    def residual(self, pred: np.ndarray) -> np.ndarray:
+        return residual_of(np.asarray(pred, dtype=float), self.observed, self.weights, **self.floor_columns)
+
+
+@dataclass
 class FitData:
     """The samples as the fit uses them (see the module): their values and weights on the host, the search's
     subset on the device, every sample as chunks of the subset's shape, the neighbour pairs and rounding bounds
@@ -142,6 +171,16 @@ class FitData:
     full_test: bool
     variance_floor: float
 
+    floor_columns: Dict[str, np.ndarray] = field(default_factory=dict)
+    """The problem's column of the channels' floors (N, 3) where the residual needs them (see
+    :func:`floor_columns`)."""
+    heldout: Optional["HeldOut"] = None
+    """The held-out samples (None where none are)."""
+
+    def residual(self, pred: np.ndarray) -> np.ndarray:
+        """The fit's residual (N, 3) of every sample at predicted values (see :func:`residual_of`)."""
+        return residual_of(np.asarray(pred, dtype=float), self.observed, self.weights, **self.floor_columns)
+
     @property
     def m_search(self) -> int:
         return int(np.prod(self.search["observed"].shape))
@@ -150,8 +189,8 @@ class FitData:
         return {k: self.host(np.asarray(a)[sel]) for k, a in self.columns.items()}
 
 
-def prepare(samples: Samples, o: FitOptions, cfg: FitConfig) -> FitData:
-    """:class:`FitData` of ``samples`` (under the fit's 64-bit mode)."""
+def prepare(samples: Samples, o: FitOptions, cfg: FitConfig, heldout: Optional[Samples] = None) -> FitData:
+    """:class:`FitData` of the training ``samples``, and the ``heldout`` ones (under the fit's 64-bit mode)."""
     jdt = o.jdt
     obs = np.asarray(samples.observed, dtype=float)
     weights_all = weights(obs, o.weight_floor)
@@ -159,8 +198,9 @@ def prepare(samples: Samples, o: FitOptions, cfg: FitConfig) -> FitData:
     def host(a):  # converted with numpy: an eager jnp conversion compiles an XLA call per process
         return device_array(a, jdt)
 
+    floored = floor_columns(floors(obs, o.weight_floor), o.residual)
     columns = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
-                   observed=obs, weight=weights_all)
+                   observed=obs, weight=weights_all, **floored)
     columns = {k: np.asarray(a) for k, a in columns.items()}
     everything = np.arange(len(samples))
     coarse = len(samples) > cfg.search.samples
@@ -183,7 +223,50 @@ def prepare(samples: Samples, o: FitOptions, cfg: FitConfig) -> FitData:
         rounding_all=rounding_all, rounding_search=rounding_all[subset] if rounding_all is not None else None,
         rounding_test=rounding_all[test_sel] if rounding_all is not None else None, n_test=n_test,
         full_test=full_test,
-        variance_floor=max(16.0 * float(jnp.finfo(jdt).eps), cfg.search.significance) ** 2)
+        variance_floor=max(16.0 * float(jnp.finfo(jdt).eps), cfg.search.significance) ** 2, floor_columns=floored,
+        heldout=None if heldout is None else HeldOut(heldout, o, len(subset), host,
+                                                     floors(obs, o.weight_floor)[0]))
+
+
+class Split(NamedTuple):
+    """The samples the fit solves on, and those it holds out to judge candidates (None: too few samples), with
+    their positions among all the samples."""
+
+    training: Samples
+    heldout: Optional[Samples]
+    train_index: np.ndarray
+    heldout_index: np.ndarray
+
+
+def split(samples: Samples, cfg: FitConfig) -> Split:
+    """Holds out ``SearchConfig.heldout_share`` of the samples: for a capture of 5 or more images, whole images
+    (every fifth, from the third: other lights, not pixels between solved ones); else samples at random."""
+    share, n = cfg.search.heldout_share, len(samples)
+    everything = Split(samples, None, np.arange(n), np.zeros(0, int))
+    if share <= 0:
+        return everything
+    image = np.asarray(samples.image)
+    images = np.unique(image)
+    if samples.meta.source == "capture" and len(images) >= 5:
+        step = max(2, int(round(1.0 / share)))
+        held = np.isin(image, images[2::step])
+    else:
+        held = np.random.default_rng(1).random(n) < share
+    if held.sum() < cfg.search.heldout_min or (~held).sum() < 4 * cfg.search.heldout_min:
+        return everything
+    train, test = np.flatnonzero(~held), np.flatnonzero(held)
+    return Split(samples.select(train), samples.select(test), train, test)
+
+
+def resolved(o: FitOptions, samples: Samples) -> FitOptions:
+    """The options with ``residual="auto"`` made concrete: ``mixed`` for samples without images (tables, MERL:
+    measured reflectance, where the relative fit missed highlights and the log fit overshot the dim values,
+    ``experiments/measured.py``), ``relative`` for captures (the residual every capture threshold was measured
+    with; on our renders the three reach the same minimum, and on the noisy capture a mixed solve of the
+    anisotropic base switched its specular lobe off, specular_color 0, and stopped there)."""
+    if o.residual != "auto":
+        return o
+    return dataclasses.replace(o, residual="relative" if samples.meta.source == "capture" else "mixed")
 
 
 def load(data, o: FitOptions) -> Samples:

@@ -25,7 +25,7 @@ import numpy as np
 from ._config import NoiseConfig, SearchConfig
 from ._structure import LAYERS
 
-__all__ = ["MISFIT", "Whiteness", "neighbour_pairs", "search_subset", "whiteness", "rounding", "chroma",
+__all__ = ["MISFIT", "Whiteness", "neighbour_pairs", "direction_pairs", "search_subset", "whiteness", "rounding", "chroma",
            "grazing_excess", "layer_order", "misfit_warning"]
 
 MISFIT = "the fit leaves a misfit that is not noise"
@@ -33,11 +33,12 @@ MISFIT = "the fit leaves a misfit that is not noise"
 
 
 def neighbour_pairs(samples, sel: np.ndarray) -> Optional[np.ndarray]:
-    """(k, 2) positions in ``sel`` of pairs of samples from horizontally or vertically adjacent pixels of
-    one image; None for samples that are not pixels of a capture's images."""
+    """(k, 2) positions in ``sel`` of pairs of neighbouring samples: for a capture's images, horizontally or
+    vertically adjacent pixels of one image; for samples without images (tables, MERL), each sample and its
+    nearest neighbour in direction space (:func:`direction_pairs`).  None where there are too few samples."""
     width, height = samples.meta.width, samples.meta.height
     if samples.meta.source != "capture" or width <= 0 or height <= 0:
-        return None
+        return direction_pairs(np.asarray(samples.wo, np.float64)[sel], np.asarray(samples.wi, np.float64)[sel, 0])
     pixel = np.asarray(samples.pixel, np.int64)[sel]
     key = np.asarray(samples.image, np.int64)[sel] * (width * height) + pixel
     order = np.argsort(key, kind="stable")
@@ -49,6 +50,22 @@ def neighbour_pairs(samples, sel: np.ndarray) -> Optional[np.ndarray]:
         hit = inside & (ordered[at] == target)
         out.append(np.stack([np.nonzero(hit)[0], order[at[hit]]], axis=1))
     return np.concatenate(out)
+
+
+def direction_pairs(wo: np.ndarray, wi: np.ndarray) -> Optional[np.ndarray]:
+    """(k, 2) pairs of each sample and its two nearest neighbours among the others, by the distance between their
+    (wo, wi) direction pairs (6-D; each pair once; two, as a pixel has two neighbours to its right and below).  A BRDF's misfit changes smoothly with the directions, so
+    it correlates between such neighbours as it does between neighbouring pixels; noise does not.  None for
+    fewer than 3 samples."""
+    from scipy.spatial import cKDTree  # (scipy comes with jax)
+
+    n = len(wo)
+    if n < 3:
+        return None
+    points = np.concatenate([wo, wi], axis=1)
+    _, idx = cKDTree(points).query(points, k=3)
+    pairs = np.sort(np.stack([np.repeat(np.arange(n), 2), idx[:, 1:].ravel()], axis=1), axis=1)
+    return np.unique(pairs[pairs[:, 0] != pairs[:, 1]], axis=0)
 
 
 def search_subset(n: int, pairs: Optional[np.ndarray], cfg: SearchConfig = SearchConfig()) -> np.ndarray:
@@ -208,26 +225,29 @@ def layer_order(parent_chroma: Optional[float], layers: Sequence[str] = LAYERS,
 
 def misfit_warning(residual: np.ndarray, observed: np.ndarray, white: Optional[Whiteness], relative_rmse: float,
                    within_rounding: Optional[float], floor: float, significance: float,
-                   noise: NoiseConfig = NoiseConfig()) -> Optional[str]:
+                   noise: NoiseConfig = NoiseConfig(), images: bool = True) -> Optional[str]:
     """The warning for a final residual shown not to be noise, or None.
 
     Shown: above the significance floor, not reproducing an integer image to within its rounding
     (``noise.rounding_share``), and contradicting the noise test (:attr:`Whiteness.plausible` false: neighbours
-    correlated beyond the threshold by ``z`` standard errors, or the largest residuals isolated).  Data without
-    neighbours (tables, MERL) cannot show it.  Where most of the squared residual, and at least twice their share
+    correlated beyond the threshold by ``z`` standard errors, or the largest residuals isolated).  ``images``:
+    the neighbours are pixels of a capture's images, else samples nearest in direction space (tables, MERL).
+    Where most of the squared residual, and at least twice their share
     of the values, lies in the values below the weights' floor (``floor`` times their channel's mean), the
     warning says so: there a small absolute difference weighs as much as a highlight's relative one."""
     if white is None or white.pairs < noise.min_pairs or white.plausible:
         return None
     if not relative_rmse > significance or (within_rounding is not None and within_rounding >= noise.rounding_share):
         return None
-    how = ("its largest residuals are in isolated pixels" if white.isolation > noise.isolation else
-           f"neighbouring pixels' residuals correlate {white.correlation:.3f} ± {white.error:.3f}, "
+    near, data = ("pixels", "images") if images else ("directions", "measured values")
+    how = (f"its largest residuals are at isolated {near}" if white.isolation > noise.isolation else
+           f"the residuals of neighbouring {near} correlate {white.correlation:.3f} ± {white.error:.3f}, "
            "noise gives about 0")
+    cause = ("another renderer's approximations, or an error in the capture's lights, geometry or colour space"
+             if images else "or an error in the measurement's directions or calibration")
     text = (f"{MISFIT} (relative RMSE {relative_rmse:.3g}; {how}): these "
-            "parameters do not reproduce the images to within their noise (an effect outside the fitted "
-            "structure or outside OpenPBR, another renderer's approximations, or an error in the capture's "
-            "lights, geometry or colour space), and the standard errors, which treat the residual as noise, "
+            f"parameters do not reproduce the {data} to within their noise (an effect outside the fitted "
+            f"structure or outside OpenPBR, {cause}), and the standard errors, which treat the residual as noise, "
             "understate the uncertainty")
     r2 = np.square(np.asarray(residual, dtype=float))
     obs = np.abs(np.asarray(observed, dtype=float))

@@ -1,12 +1,19 @@
 """The least-squares problem of one structure, and its compiled kernels.
 
-Residuals are *relative with a floor*::
+Three residuals share a floor per RGB channel, floor_c = w * mean_s |observed_c| + 1e-6 (:func:`weights`).
+*Relative* (``residual="relative"``)::
 
-    r = (predicted - observed) / (|observed| + floor_c),   floor_c = w * mean_s |observed_c| + 1e-6
+    e = (predicted - observed) / (|observed| + floor_c)
 
-per sample and RGB channel (:func:`weights`), so that a highlight 1000x brighter than the diffuse floor weighs
+per sample and channel, so that a highlight 1000x brighter than the diffuse floor weighs
 no more than it, while near-black pixels cannot dominate either.  ``w`` is the fit's ``weight_floor`` (1 % by
-default); a larger one weighs the dim values less.
+default); a larger one weighs the dim values less.  Or *log-compressed* with the same floor (``residual="log"``,
+:func:`residual_of`): ln(predicted + floor_c) - ln(observed + floor_c), which equals the relative residual to
+first order, and which costs as much for overshooting a highlight by a factor as for missing it by that factor
+(the relative residual costs at most 1 for missing it, and without bound for overshooting).  Or *mixed*
+(``residual="mixed"``, the default for tables): the square root of the mean of the two squares, so that the fit minimises
+the sum of both costs and is judged well in both metrics (``docs/fitting.md`` has the measurement that chose
+it: on measured tables the relative fit missed highlights, the log fit overshot the dim values).
 
 A :class:`Problem` is a pytree of one structure's samples and partition.  :class:`Chunks` cuts every sample
 into chunks of one shape (the search subset's), so that the kernels compiled for the search serve every
@@ -16,7 +23,7 @@ sample of any capture: the same shapes, the same executables (in memory and on d
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Sequence
+from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence
 
 import equinox as eqx
 import jax
@@ -31,15 +38,56 @@ from .._parameters import PARAMETERS
 from .._reparam import Partition
 from .._solvers import _normal_equations, solve
 
-__all__ = ["Problem", "Chunks", "Step", "weights", "as_dtype_values", "NO_PARTITION", "lm_run", "curvature",
+__all__ = ["RESIDUALS", "FLOOR_COLUMN", "floor_columns", "Problem", "Chunks", "Step", "floors", "weights", "residual_of", "as_dtype_values", "NO_PARTITION", "lm_run", "curvature",
            "prediction", "packed", "unpacked", "dx_du", "summed_curvature", "summed_normal_equations",
            "residual_weighted", "normal_equations"]
 
 
+RESIDUALS = ("auto", "mixed", "relative", "log")
+"""The residuals a fit can minimise (see the module); ``auto``: mixed for tables and MERL files, relative for
+captures (:func:`openpbr_fit._fit._data.resolved`)."""
+
+
+FLOOR_COLUMN = {"relative": None, "log": "shift", "mixed": "blend"}  # ("auto" is resolved first)
+"""The problem's column that holds the floors of each residual (none for relative residuals)."""
+
+
+def floors(observed: np.ndarray, share: float) -> np.ndarray:
+    """Every channel's floor share * mean |observed| + 1e-6, broadcast to ``observed``'s shape."""
+    return np.broadcast_to(share * np.mean(np.abs(observed), axis=0) + 1e-6, observed.shape)
+
+
+def floor_columns(floors_of: np.ndarray, residual: str) -> Dict[str, np.ndarray]:
+    """The problem's column of the channels' floors (N, 3) that ``residual`` needs (none for relative ones)."""
+    column = FLOOR_COLUMN[residual]
+    return {} if column is None else {column: np.ascontiguousarray(floors_of)}
+
+
 def weights(observed: np.ndarray, share: float) -> np.ndarray:
     """Every value's residual weight 1 / (|observed| + share * its channel's mean |observed| + 1e-6)."""
-    floor = share * np.mean(np.abs(observed), axis=0) + 1e-6
-    return 1.0 / (np.abs(observed) + floor)
+    return 1.0 / (np.abs(observed) + floors(observed, share))
+
+
+def residual_of(pred, observed, weight, shift=None, blend=None):
+    """The residual of predicted values (numpy or jax): relative, ``(pred - observed) * weight``; or, with the
+    channels' floors ``shift``, log-compressed, ``ln(pred+ + shift) - ln(observed+ + shift)`` (x+ = max(x, 0)),
+    times ``weight * (|observed| + shift)`` (1, or 0 for a sample that a chunk masks), which equals the relative
+    residual to first order: the two agree on a good fit, and the log residual stays bounded over a highlight
+    the model overshoots.  With the floors ``blend`` instead: the mixed residual ``l sqrt((1 + (e/l)^2) / 2)``
+    of the log residual l and the relative one e = exp(l) - 1 (both of the floored values), whose square is the
+    mean of their squares; it too equals the relative residual to first order."""
+    if shift is None and blend is None:
+        return (pred - observed) * weight
+    xp = jnp if isinstance(pred, jax.Array) else np
+    s = shift if shift is not None else blend
+    scale = weight * (xp.abs(observed) + s)
+    log = xp.log(xp.maximum(pred, 0.0) + s) - xp.log(xp.maximum(observed, 0.0) + s)
+    if blend is None:
+        return scale * log
+    small = xp.abs(log) < 1e-3
+    safe = xp.where(small, 1.0, log)
+    ratio = xp.where(small, 1.0 + 0.5 * log, xp.expm1(xp.minimum(safe, 30.0)) / safe)  # e / l, 1 at l = 0
+    return scale * log * xp.sqrt(0.5 * (1.0 + ratio * ratio))
 
 
 def as_dtype_values(values: Mapping[str, Any], dtype) -> Dict[str, Any]:
@@ -70,6 +118,10 @@ class Problem(eqx.Module):
     exposure: jax.Array
     observed: jax.Array
     weight: jax.Array
+    shift: Optional[jax.Array] = None
+    """The channels' floors (N, 3) for log-compressed residuals; None: relative residuals."""
+    blend: Optional[jax.Array] = None
+    """The channels' floors (N, 3) for mixed residuals (see :func:`residual_of`); None: not those."""
 
     def values(self, u):
         return self.partition.unpack(u)
@@ -79,11 +131,11 @@ class Problem(eqx.Module):
         return predict(_SampleView(self.wo, self.wi, self.illuminance, self.exposure), values, self.structure)
 
     def __call__(self, u, args=None):
-        """Weighted residuals (N, 3)."""
-        return (self.predict(self.values(u)) - self.observed) * self.weight
+        """Weighted residuals (N, 3) (see :func:`residual_of`)."""
+        return residual_of(self.predict(self.values(u)), self.observed, self.weight, self.shift, self.blend)
 
 
-_ARRAYS = ("wo", "wi", "illuminance", "exposure", "observed", "weight")
+_ARRAYS = ("wo", "wi", "illuminance", "exposure", "observed", "weight", "shift", "blend")
 
 NO_PARTITION = Partition((), {})
 """The partition of every problem given to :func:`prediction`, which does not use it: one executable per
@@ -94,9 +146,17 @@ class Chunks:
     """Every sample, as chunks of one size (the search subset's): chunk i holds samples
     [i·size, (i+1)·size), the last one the last ``size`` samples, with weight 0 on those the chunk before
     it already holds.  ``arrays``: ``wo, wi, illuminance, exposure, observed, weight`` of every sample;
-    ``host(a)``: a host array as a device array of the fit's dtype."""
+    ``host(a)``: a host array as a device array of the fit's dtype; ``pad``: fewer samples than ``size`` make one
+    chunk of that size all the same (padded with copies at weight 0), so that they reuse the executables of that
+    shape."""
 
-    def __init__(self, arrays: Mapping[str, np.ndarray], size: int, host: Callable):
+    def __init__(self, arrays: Mapping[str, np.ndarray], size: int, host: Callable, pad: bool = False):
+        n = len(arrays["observed"])
+        if pad and n < size:  # one chunk of exactly ``size``: the samples, then copies of them at weight 0
+            take = np.arange(size) % n
+            arrays = {k: np.asarray(a)[take] for k, a in arrays.items()}
+            arrays["weight"] = np.where((np.arange(size) < n)[:, None], arrays["weight"], 0.0)
+        self.n_samples = n
         n = len(arrays["observed"])
         self.n, self.size = n, min(size, n)
         self.starts = list(range(0, n - self.size, self.size)) + [n - self.size]
@@ -112,7 +172,7 @@ class Chunks:
     def of(cls, problem: Problem, size: int) -> "Chunks":
         """The samples of ``problem`` in chunks of ``size`` (its arrays' dtype)."""
         dtype = problem.observed.dtype
-        arrays = {k: np.asarray(getattr(problem, k)) for k in _ARRAYS}
+        arrays = {k: np.asarray(getattr(problem, k)) for k in _ARRAYS if getattr(problem, k) is not None}
         return cls(arrays, size, lambda a: device_array(a, dtype))
 
     def problems(self, partition: Partition, structure: Structure) -> List[Problem]:
@@ -121,7 +181,7 @@ class Chunks:
     def join(self, parts: Sequence[np.ndarray]) -> np.ndarray:
         """Per-chunk rows (size, ...) back to the samples' order (n, ...)."""
         last = parts[-1][(len(self.starts) - 1) * self.size - self.starts[-1]:]
-        return np.concatenate([np.asarray(p) for p in parts[:-1]] + [np.asarray(last)], axis=0)
+        return np.concatenate([np.asarray(p) for p in parts[:-1]] + [np.asarray(last)], axis=0)[:self.n_samples]
 
     def predict(self, structure: Structure, values) -> np.ndarray:
         """The model's values of every sample (n, 3) at ``values`` (every parameter's)."""

@@ -113,8 +113,7 @@ def refine(search: Search, key: Key, best: Candidate, ready, kernels: ResultKern
             cost_all = at_u[0]
         else:
             ready.result()  # the prediction is being built beside: not a second build of it here
-            r_full = (d.chunks.predict(f.structure, as_dtype_values(search.values_of(key), o.jdt)) - d.observed
-                      ) * d.weights
+            r_full = d.residual(d.chunks.predict(f.structure, as_dtype_values(search.values_of(key), o.jdt)))
             cost_all = 0.5 * float(np.sum(r_full ** 2))
         refined = not 2.0 * cost_all / d.m <= cfg.refine.below ** 2
     if not refined:
@@ -195,7 +194,7 @@ class Precise:
             meat = summed_curvature(residual_weighted(problems, rs, lambda a: device_array(a, jnp.float64)), u64)[1]
             return cost, jtj, meat, np.asarray(dx_du(part64, u64), dtype=float)
 
-    def polish(self, part: Partition, s: Structure, u):
+    def polish(self, part: Partition, s: Structure, u, released: Tuple[str, ...] = ()):
         """LM steps in float64 over every sample from u: (u, ½‖r‖² there, ½‖r‖² at the start, steps, converged).
         Along a direction that float32's JᵀJ cannot resolve, its solve stops wherever its steps became too small
         to measure."""
@@ -204,7 +203,7 @@ class Precise:
             normal = lambda y_: ch.curvature(part64, s, y_)[:3]  # noqa: E731
             at0 = normal(u64)
             y, cost, ok, n, _, _, _ = solve_summed(normal, u64, self.data.m, steps=self.cfg.refine.polish_steps,
-                                                   rtol=1e-10, box=part64.box(jnp.float64), at_y0=at0)
+                                                   rtol=1e-10, box=part64.box(jnp.float64, released), at_y0=at0)
             return np.asarray(y, dtype=float), cost, float(at0[0]), n, ok
 
 
@@ -224,7 +223,7 @@ def polish_if_unresolved(search: Search, key: Key, best: Candidate, refined: boo
             part, u, jtj_all, search.values_of(key), d.m, search.cfg)):
         return best, False
     tp = time.perf_counter()
-    u64, cost64, cost_start, n64, ok64 = precise.polish(part, f.structure, u)
+    u64, cost64, cost_start, n64, ok64 = precise.polish(part, f.structure, u, f.released)
     if math.isfinite(cost64) and cost64 <= cost_start:
         search.fitted[key] = dataclasses.replace(f, u=device_array(u64, o.jdt))
         best = dataclasses.replace(best, cost=cost64, iterations=best.iterations + n64)

@@ -47,10 +47,32 @@ class Candidate:
     grazing_excess: Optional[float] = None
     """How much brighter the data are than it at grazing views, on the search's subset, which orders the layer
     round after it."""
+    heldout_cost: Optional[float] = None
+    """½‖r‖² over the held-out samples at its solution (None where none are held out): a layer is kept only where
+    it lowers this by ``SearchConfig.heldout_gain``."""
+    heldout_m: int = 0
+    """The number of held-out residuals."""
+    m: int = 0
+    """The number of residuals it was solved on."""
+    implausible: str = ""
+    """Why the layer it adds does not do what its name says, where it does not (see ``._plausible``): such a
+    candidate is not kept."""
+    released: Tuple[str, ...] = ()
+    """Parameters the held-out samples took beyond their norm range (see ``._release``)."""
 
     @property
     def label(self) -> str:
         return "+".join((self.base,) + self.layers)
+
+    @property
+    def train_rmse(self) -> Optional[float]:
+        """RMS of its residuals on the samples it was solved on."""
+        return math.sqrt(2.0 * self.cost / self.m) if self.m else None
+
+    @property
+    def heldout_rmse(self) -> Optional[float]:
+        """RMS of its residuals on the held-out samples."""
+        return None if self.heldout_cost is None else math.sqrt(2.0 * self.heldout_cost / max(self.heldout_m, 1))
 
 
 @dataclass
@@ -89,6 +111,8 @@ class FitResult:
     (``Samples.quantum``; None for float data)."""
     weight_floor: float = 0.01
     """The residuals' weight floor the fit used (see ``._problem``)."""
+    residual: str = "relative"
+    """What the fit minimised: relative or log-compressed residuals (see ``._problem``)."""
     config: FitConfig = field(repr=False, default=FitConfig())
     """The settings the fit ran with."""
 
@@ -100,7 +124,9 @@ class FitResult:
         """The search's rule, in words, with this fit's settings."""
         s, n = self.config.search, self.config.noise
         return (f"BIC = m log(max(2 cost / m, max(16 eps, {s.significance})^2)) + k log m, layer kept "
-                f"when BIC falls by > {s.bic_margin}; search on <= {s.samples} samples (multi-starts "
+                f"when BIC falls by > {s.bic_margin}, the cost by {s.layer_min_gain:.0%} and the cost over the "
+                f"{s.heldout_share:.0%} of the samples held out of every solve by {s.heldout_gain:.0%}, every "
+                f"layer doing what its name says; search on <= {s.samples} samples (multi-starts "
                 f"screened by {self.config.starts.screen_steps}-step lm runs), refined on all unless the search's "
                 f"fit is already at the dtype's rounding level or reproduces every sample to "
                 f"{self.config.refine.below:g}; the search also ends at a structure kept over its parent whose "
@@ -109,11 +135,20 @@ class FitResult:
                 f"{n.isolation} times their neighbours') or reproduces >= {n.rounding_share:.0%} of an integer "
                 f"image's values to within their rounding with <= {n.correlation} of its squares beyond it")
 
+    def residual_formula(self) -> str:
+        """What the fit minimised, as a formula (s_c: each channel's floor)."""
+        s_c = f"s_c = {self.weight_floor:g} mean|obs_c| + 1e-6"
+        return {"relative": f"relative: e = (pred - obs) / (|obs| + {s_c[6:]})",
+                "log": f"log: l = ln(pred+ + s_c) - ln(obs+ + s_c), {s_c}",
+                "mixed": f"mixed: l sqrt((1 + (e/l)^2) / 2), l = ln(pred+ + s_c) - ln(obs+ + s_c), "
+                         f"e = exp(l) - 1, {s_c}"}[self.residual]
+
     def fit_section(self) -> dict:
         """The ``fit`` section of the material JSON."""
         return {
             "solver": self.solver,
             "structure": self.candidate.label,
+            **({"released": list(self.candidate.released)} if self.candidate.released else {}),
             "masking": self.structure.masking,
             "converged": self.converged,
             "iterations": self.iterations,
@@ -131,7 +166,7 @@ class FitResult:
             "strongest_correlations": [[a, b, round(c, 4)] for a, b, c in self.correlations],
             "candidates": [_candidate_row(c) for c in self.candidates],
             "criterion": self.criterion(),
-            "residual": f"relative: (pred - obs) / (|obs| + {self.weight_floor:g} mean|obs_c| + 1e-6)",
+            "residual": self.residual_formula(),
             **({"residual_whiteness": self.whiteness.as_dict()} if self.whiteness is not None else {}),
             **({"within_rounding": round(self.within_rounding, 5)} if self.within_rounding is not None else {}),
             "warnings": list(self.warnings),
@@ -172,6 +207,10 @@ def _value_text(v, se) -> str:
 def _candidate_row(c: Candidate) -> dict:
     return dict({"structure": c.label, "cost": c.cost, "free_parameters": c.k, "bic": c.bic,
                  "converged": c.converged, "iterations": c.iterations, "seconds": round(c.seconds, 3)},
+                **({"train_rmse": c.train_rmse} if c.train_rmse is not None else {}),
+                **({"heldout_rmse": c.heldout_rmse} if c.heldout_rmse is not None else {}),
+                **({"implausible": c.implausible} if c.implausible else {}),
+                **({"released": list(c.released)} if c.released else {}),
                 **({"residual_whiteness": c.whiteness.as_dict()} if c.whiteness is not None else {}),
                 **({"within_rounding": round(c.within_rounding, 5), "rounding_excess": round(c.rounding_excess, 5)}
                    if c.within_rounding is not None else {}),

@@ -30,6 +30,7 @@ from .._reparam import Partition, as_python
 from ._config import FitConfig
 from ._data import FitData, FitOptions, Log, Origin
 from ._noise import chroma, grazing_excess, layer_order, rounding, whiteness
+from ._plausible import layer_problem
 from ._problem import NO_PARTITION, Problem, summed_normal_equations, unpacked
 from ._result import Candidate
 from ._rounds import Seat
@@ -55,6 +56,15 @@ class Fitted:
     jtj: Any
     start: Dict[str, Any]
     normal_at_u: Any = None
+    released: Tuple[str, ...] = ()
+    """Free parameters whose box is the released one (``._release``)."""
+
+
+def _joined(pairs: Optional[np.ndarray], more: Optional[np.ndarray], offset: int) -> Optional[np.ndarray]:
+    """Two sets of neighbour pairs over concatenated samples (the second's indices shifted by ``offset``)."""
+    if more is None or len(more) == 0:
+        return pairs
+    return more + offset if pairs is None else np.concatenate([pairs, more + offset])
 
 
 class _Plan(NamedTuple):
@@ -227,10 +237,15 @@ class Search:
         white = whiteness(resid, d.pairs_search, cfg.noise)
         within, excess = (rounding(resid, d.rounding_search) if d.rounding_search is not None else (None, None))
         ends, normal_all = False, None
+        held = self.heldout_cost(best.setup.problem.partition, plan.structure, r.u)
+        added = set(key.layers) - set(parent.layers) if parent is not None else set()
+        values = as_python(unpacked(best.setup.problem.partition, r.u))
+        # every layer must still mean what it says (a fuzz added with a colour may turn black under a later layer)
+        odd = next((p for p in (layer_problem(values, layer) for layer in sorted(key.layers)) if p), "") \
+            if added else ""
         # the noise and rounding tests over more samples, for a candidate that the subset does not contradict and
         # that would be kept over its parent (a layer round's candidates)
-        kept = parent is None or (r.cost < parent.cost * (1.0 - cfg.search.layer_min_gain)
-                                  and bic < parent.bic - cfg.search.bic_margin)
+        kept = parent is None or (not odd and self.beats(r.cost, bic, held, parent))
         screen = len(plan.setups) > 1
         if kept and (self.o.solver == "lm" or screen) and not cancelled() and (
                 (white is not None and white.plausible)
@@ -247,8 +262,26 @@ class Search:
                 within_t is not None and within_t >= cfg.noise.rounding_share
                 and excess_t <= cfg.search.layer_min_gain))
         cand = Candidate(key.base, key.layers, r.cost, k, bic, r.converged, r.steps, seconds, r.why, white, within,
-                         excess, ends, chroma(resid, d.pairs_search), grazing_excess(resid, d.search["wo"], cfg.search))
+                         excess, ends, chroma(resid, d.pairs_search), grazing_excess(resid, d.search["wo"], cfg.search),
+                         held, 0 if d.heldout is None else d.heldout.m, m, odd)
         return cand, normal_all
+
+    def beats(self, cost: float, bic: float, heldout: Optional[float], parent: Candidate) -> bool:
+        """Whether a candidate that extends ``parent`` by a layer earns it: its BIC falls by ``bic_margin``, its cost
+        by ``layer_min_gain``, and its held-out cost (where samples are held out) by ``heldout_gain`` -- under a
+        misfit that is not noise, every parameter "pays" in the BIC, and only the held-out samples tell a layer
+        that generalises from one that fits the misfit."""
+        sc = self.cfg.search
+        held_ok = heldout is None or parent.heldout_cost is None or heldout < parent.heldout_cost * (
+            1.0 - sc.heldout_gain)
+        return cost < parent.cost * (1.0 - sc.layer_min_gain) and bic < parent.bic - sc.bic_margin and held_ok
+
+    def heldout_cost(self, part: Partition, s: Structure, u) -> Optional[float]:
+        """½‖r‖² over the held-out samples at u (one evaluation per chunk by the compiled solve), or None."""
+        h, so = self.data.heldout, self.so
+        if h is None:
+            return None
+        return summed_normal_equations(h.chunks.problems(part, s), u, "lm", so.max_steps, so.rtol, so.atol)[0]
 
     def noise_test(self, part: Partition, s: Structure, u):
         """(Whiteness, share within the rounding, share of the squares beyond it, and the normal equations over
@@ -259,8 +292,16 @@ class Search:
         cost, jtj, jtr, rs = summed_normal_equations(problems, u, "lm", so.max_steps, so.rtol, so.atol,
                                                      residuals=True)
         r = d.chunks.join(rs) if d.full_test else np.concatenate(rs)
-        white = whiteness(r, d.pairs_test, self.cfg.noise)
-        within, excess = rounding(r, d.rounding_test) if d.rounding_test is not None else (None, None)
+        pairs, bound = d.pairs_test, d.rounding_test
+        h = d.heldout
+        if h is not None:  # the held-out samples' residuals too, each with its own neighbours and bounds
+            rh = h.chunks.join(summed_normal_equations(h.chunks.problems(part, s), u, "lm", so.max_steps, so.rtol,
+                                                       so.atol, residuals=True)[3])
+            pairs = _joined(pairs, h.pairs, len(r))
+            bound = None if bound is None or h.rounding is None else np.concatenate([bound, h.rounding])
+            r = np.concatenate([r, rh])
+        white = whiteness(r, pairs, self.cfg.noise)
+        within, excess = rounding(r, bound) if bound is not None else (None, None)
         return white, within, excess, ((cost, jtj, jtr) if d.full_test else None)
 
     # -- the search -----------------------------------------------------------------------------------
@@ -312,8 +353,9 @@ class Search:
 
     def _round(self, best: Candidate, parents: Sequence[Candidate], emitting: bool) -> Optional[Candidate]:
         """One layer round: every layer not yet in each parent, in the order :func:`layer_order` gives; the round's
-        best candidate by BIC if it beats ``best`` by the margin and lowers its cost by ``layer_min_gain`` (with
-        noise a warm-started layer's longer solve alone can buy the BIC's margin), else None."""
+        best candidate by BIC among those that earn their layer over ``best`` (:meth:`beats`; with noise a
+        warm-started layer's longer solve alone can buy the BIC's margin, hence the least gain in cost), else
+        None."""
         sc = self.cfg.search
         keys, tasks = [], []
         for parent in parents:
@@ -327,11 +369,9 @@ class Search:
                                  self.candidate(k, w, st, seat=seat, parent=p))
         results = self.runner.round(tasks, lambda j: self.log.say(
             f"{keys[j].label:40s} stopped: a candidate queued before it reached the floor or the noise"))
-        trials = [c for c in results if c is not None and c.cost < best.cost * (1.0 - sc.layer_min_gain)]
-        challenger = min(trials, key=lambda c: c.bic) if trials else None
-        if challenger is None or challenger.bic >= best.bic - sc.bic_margin:
-            return None
-        return challenger
+        trials = [c for c in results if c is not None and not c.implausible
+                  and self.beats(c.cost, c.bic, c.heldout_cost, best)]
+        return min(trials, key=lambda c: c.bic) if trials else None
 
     def _given(self, key: Key) -> Candidate:
         """A structure fitted as given: from every base start combined with its layers' own; a film as in the search,

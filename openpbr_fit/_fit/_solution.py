@@ -4,13 +4,14 @@ prediction of every sample."""
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, NamedTuple, Tuple
+from typing import Any, Dict, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
 from .._disable import irrelevant
 from .._material import Material
 from .._parameters import NUMERIC_PARAMETERS, PARAMETERS
+from ._plausible import warnings_for
 from ._problem import as_dtype_values, residual_weighted, summed_curvature, summed_normal_equations
 from ._refine import Precise
 from ._result import Candidate
@@ -37,6 +38,9 @@ class Solution(NamedTuple):
     undetermined: Dict[str, str]
     warnings: List[str]
     predicted: np.ndarray
+    """The prediction of every training sample."""
+    heldout_predicted: Optional[np.ndarray]
+    """The prediction of every held-out sample (None where none are)."""
 
 
 def _curvature(search: Search, f: Fitted, precise: Precise, in_float64: bool) -> Curvature:
@@ -63,13 +67,17 @@ def solution(search: Search, key: Key, best: Candidate, precise: Precise, in_flo
     part = f.partition
 
     def residuals_of(vals):
-        return (d.chunks.predict(f.structure, as_dtype_values(vals, o.jdt)) - d.observed) * d.weights
+        return d.residual(d.chunks.predict(f.structure, as_dtype_values(vals, o.jdt)))
 
     def cost_of(vals):
         return 0.5 * float(np.sum(residuals_of(vals) ** 2))
 
+    def heldout_of(vals):
+        return 0.5 * float(np.sum(d.heldout.residual(d.heldout.chunks.predict(f.structure,
+                                                                              as_dtype_values(vals, o.jdt))) ** 2))
+
     tidied = tidy(search.values_of(key), part, best, cost_of, 0.5 * d.m * d.variance_floor,
-                  cfg.search.layer_min_gain)
+                  cfg.search.layer_min_gain, heldout_of if d.heldout is not None else None, cfg.search.heldout_gain)
     values, best = tidied.values, tidied.candidate
     unc = uncertainty(part, f.u, values, tidied.at_bound, _curvature(search, f, precise, in_float64), d.m, cfg,
                       o.dtype, residuals_of, lambda: Curvature(*precise.curvature(part, f.structure, f.u), True),
@@ -96,6 +104,9 @@ def solution(search: Search, key: Key, best: Candidate, precise: Precise, in_flo
     correlations = [c for c in unc.correlations
                     if not {c[0].split("[")[0], c[1].split("[")[0]} & (off | tidied.at_bound | unknown)][:5]
     warnings += [f"{name} is undetermined by these data" for name in undetermined if name in free]
+    warnings += warnings_for(values, free, f.released)
     material = Material(values, name="fitted")
-    predicted = d.chunks.predict(f.structure, as_dtype_values(values, o.jdt))
-    return Solution(best, f, material, free, off, std, correlations, undetermined, warnings, predicted)
+    on_device = as_dtype_values(values, o.jdt)
+    predicted = d.chunks.predict(f.structure, on_device)
+    held = None if d.heldout is None else d.heldout.chunks.predict(f.structure, on_device)
+    return Solution(best, f, material, free, off, std, correlations, undetermined, warnings, predicted, held)

@@ -15,7 +15,7 @@ from .._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from .._reparam import Partition
 from ._config import StartsConfig
 from .._aot import device_array
-from ._problem import Problem, as_dtype_values, packed, prediction, weights
+from ._problem import Problem, as_dtype_values, floor_columns, floors, packed, prediction, residual_of, weights
 from ._structure import LAYERS, LAYER_WEIGHT, Key, parse
 
 __all__ = ["FIXED_BY_DEFAULT", "UNOBSERVABLE_PREFIXES", "Estimates", "Start", "FilmGrid", "FILM_GRID", "estimates",
@@ -213,7 +213,10 @@ def film_starts(problem: Problem, values: Mapping[str, Any], dtype, neutral: Map
                                  "thin_film_thickness": device_array(d, dtype)})
             for n, d in grid]  # all dispatched, then read
     obs, weight = np.asarray(problem.observed, dtype=float), np.asarray(problem.weight, dtype=float)
-    costs = np.array([0.5 * np.sum(((np.asarray(r, dtype=float) - obs) * weight) ** 2) for r in rows])
+    floored = {k: np.asarray(getattr(problem, k), dtype=float) for k in ("shift", "blend")
+               if getattr(problem, k) is not None}
+    costs = np.array([0.5 * np.sum(residual_of(np.asarray(r, dtype=float), obs, weight, **floored) ** 2)
+                      for r in rows])
     optical = grid[:, 0] * grid[:, 1]
     best: List[float] = []
     for i in np.argsort(np.where(np.isfinite(costs), costs, np.inf)):
@@ -250,7 +253,7 @@ def problem_at(values: Mapping[str, Any], free: Sequence[str], structure, arrays
 
 def build_problem(samples, structure: str, *, start: Optional[Mapping[str, Any]] = None, free: Sequence[str] = (),
                   dtype: str = "float32", weight_floor: float = 0.01, masking: str = "separable",
-                  config: StartsConfig = StartsConfig()) -> ProblemSetup:
+                  residual: str = "relative", config: StartsConfig = StartsConfig()) -> ProblemSetup:
     """The fitter's least-squares problem of ``structure`` (e.g. ``"dielectric+coat"``) over every one of
     ``samples``, at its data-driven start: the base colour from the data, the layers at their start weights,
     ``start`` (parameter values; the specification defaults elsewhere) for the rest, the free parameters those the
@@ -266,6 +269,7 @@ def build_problem(samples, structure: str, *, start: Optional[Mapping[str, Any]]
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
     obs = np.asarray(samples.observed, dtype=float)
     arrays = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
-                  observed=obs, weight=weights(obs, weight_floor))
+                  observed=obs, weight=weights(obs, weight_floor),
+                  **floor_columns(floors(obs, weight_floor), residual))
     arrays = {k: device_array(np.asarray(a), jdt) for k, a in arrays.items()}
     return problem_at(v, free_names, structure_of(v).with_masking(masking), arrays, jdt)

@@ -9,7 +9,7 @@ that metalness 1, roughness 0 or a coat weight 0 are reported exactly.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, NamedTuple, Set
+from typing import Any, Callable, Dict, NamedTuple, Optional, Set
 
 import numpy as np
 
@@ -30,10 +30,12 @@ class Tidied(NamedTuple):
 
 
 def tidy(values: Dict[str, Any], part: Partition, best: Candidate, cost_of: Callable[[Dict[str, Any]], float],
-         floor_cost: float, layer_min_gain: float) -> Tidied:
+         floor_cost: float, layer_min_gain: float, heldout_of: Optional[Callable[[Dict[str, Any]], float]] = None,
+         heldout_gain: float = 0.0) -> Tidied:
     """Snaps every free parameter that ended next to a closed bound onto it when the cost does not grow; leaves out
-    a layer whose weight is 0, or whose removal keeps the cost within ``layer_min_gain`` (or the floor, e.g.
-    anisotropy of a base lobe the coat's IOR hides); renormalises luminance x colour so that max(colour) = 1."""
+    a layer whose weight is 0, whose removal keeps the cost within ``layer_min_gain`` (or the floor, e.g.
+    anisotropy of a base lobe the coat's IOR hides), or raises the held-out cost (``heldout_of(values)``) by less
+    than ``heldout_gain``; renormalises luminance x colour so that max(colour) = 1."""
     cost_now = cost_of(values)
     at_bound: Set[str] = set()
     for name in part.free:
@@ -50,6 +52,7 @@ def tidy(values: Dict[str, Any], part: Partition, best: Candidate, cost_of: Call
         if c <= cost_now * (1.0 + 1e-4) + 1e-12:
             values, cost_now = trial, min(c, cost_now)
             at_bound.add(name)
+    held_now = heldout_of(values) if heldout_of is not None else None
     for layer in best.layers:
         w = LAYER_WEIGHT[layer]
         if float(values[w]) == 0.0:
@@ -57,8 +60,10 @@ def tidy(values: Dict[str, Any], part: Partition, best: Candidate, cost_of: Call
         trial = dict(values)
         trial[w] = 0.0
         c = cost_of(trial)
-        if c <= max(cost_now * (1.0 + layer_min_gain), floor_cost):
-            values, cost_now = trial, c
+        held = heldout_of(trial) if held_now is not None else None
+        if c <= max(cost_now * (1.0 + layer_min_gain), floor_cost) or (
+                held is not None and held <= held_now * (1.0 + heldout_gain)):
+            values, cost_now, held_now = trial, c, held
     dropped = tuple(layer for layer in best.layers if float(values[LAYER_WEIGHT[layer]]) == 0.0)
     if dropped:
         best = dataclasses.replace(best, layers=tuple(layer for layer in best.layers if layer not in dropped))
