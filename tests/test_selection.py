@@ -61,7 +61,8 @@ def test_layers_that_do_not_mean_what_they_say():
     base = opf.Material(GREY).parameters
     assert fitting.layer_problem({**base, "fuzz_weight": 1.0, "fuzz_color": (0.01, 0.0, 0.02)}, "fuzz")
     assert not fitting.layer_problem({**base, "fuzz_weight": 1.0, "fuzz_color": (0.5, 0.4, 0.3)}, "fuzz")
-    assert not fitting.layer_problem({**base, "fuzz_weight": 0.3, "fuzz_color": (0.0, 0.0, 0.0)}, "fuzz")
+    assert fitting.layer_problem({**base, "fuzz_weight": 0.11, "fuzz_color": (0.0, 0.0, 0.0)}, "fuzz")
+    assert not fitting.layer_problem({**base, "fuzz_weight": 0.03, "fuzz_color": (0.0, 0.0, 0.0)}, "fuzz")
     assert "too thin" in fitting.layer_problem({**base, "thin_film_weight": 1.0, "thin_film_thickness": 0.03},
                                                "thin_film")
     assert "limit" in fitting.layer_problem({**base, "thin_film_weight": 1.0, "thin_film_ior": 3.0}, "thin_film")

@@ -13,10 +13,13 @@ import numpy as np
 from .._parameters import PARAMETERS
 from .._reparam import range_kind, to_constrained, u_limits
 
-__all__ = ["warnings_for", "layer_problem", "DARK", "THIN_FILM"]
+__all__ = ["warnings_for", "layer_problem", "DARK", "DARK_WEIGHT", "THIN_FILM"]
 
 DARK = 0.05
 """A colour whose largest channel is at most this is black for the layer checks."""
+DARK_WEIGHT = 0.05
+"""A near-black fuzz or coat at this weight or more changes the appearance by a few percent (the reference carpaint
+capture, another renderer's, gained a black fuzz at weight 0.11 that darkened its grazing views)."""
 THIN_FILM = 0.05
 """A film thinner than this (µm) barely interferes in the visible (its first order lies in the ultraviolet)."""
 
@@ -62,14 +65,14 @@ def warnings_for(values: Mapping[str, Any], free: Sequence[str], released: Seque
 
 def layer_problem(values: Mapping[str, Any], layer: str) -> str:
     """Why ``layer`` at ``values`` does not do what its name says ('' where it does): a fuzz or a coat that is
-    near black at a weight of 0.5 or more (a darkening or an absorber, not a sheen or a clear layer), a film
-    thinner than :data:`THIN_FILM` (no interference), or an IOR of the layer on the solver's limit.  The search
+    near black at a weight of :data:`DARK_WEIGHT` or more (a darkening or an absorber, not a sheen or a clear
+    layer), a film thinner than :data:`THIN_FILM` (no interference), or an IOR of the layer on the solver's limit.  The search
     does not keep such a layer: it stands in for an effect the structure does not have, and the fit then says
     that the material does not reproduce the data instead (``misfit``)."""
-    if layer == "fuzz" and float(values["fuzz_weight"]) >= 0.5 and max(values["fuzz_color"]) <= DARK:
+    if layer == "fuzz" and float(values["fuzz_weight"]) >= DARK_WEIGHT and max(values["fuzz_color"]) <= DARK:
         return "a near-black fuzz (it darkens grazing views)"
     if layer == "coat":
-        if float(values["coat_weight"]) >= 0.5 and max(values["coat_color"]) <= DARK:
+        if float(values["coat_weight"]) >= DARK_WEIGHT and max(values["coat_color"]) <= DARK:
             return "a near-black coat (it absorbs what it covers)"
         if _on_limit("coat_ior", float(values["coat_ior"])):
             return "the coat's IOR on the solver's limit"
@@ -90,11 +93,11 @@ def _on_limit(name: str, value: float) -> bool:
 def _layer_warnings(values: Mapping[str, Any], free: Sequence[str]) -> List[str]:
     out = []
     fuzz, coat, film = (float(values["fuzz_weight"]), float(values["coat_weight"]), float(values["thin_film_weight"]))
-    if fuzz >= 0.5 and max(values["fuzz_color"]) <= DARK and "fuzz_color" in free:
+    if fuzz >= DARK_WEIGHT and max(values["fuzz_color"]) <= DARK and "fuzz_color" in free:
         out.append(f"the fuzz is near black at weight {fuzz:.3g} (fuzz_color {_text(values['fuzz_color'])}): it "
                    "darkens grazing views instead of adding a sheen, standing in for an effect the structure "
                    "does not have")
-    if coat >= 0.5 and max(values["coat_color"]) <= DARK and "coat_color" in free:
+    if coat >= DARK_WEIGHT and max(values["coat_color"]) <= DARK and "coat_color" in free:
         out.append(f"the coat is near black at weight {coat:.3g} (coat_color {_text(values['coat_color'])}): it "
                    "absorbs what it covers instead of tinting it")
     if film > 0.0 and float(values["thin_film_thickness"]) < THIN_FILM and "thin_film_thickness" in free:
