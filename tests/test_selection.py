@@ -37,13 +37,18 @@ def test_samples_are_held_out_by_image_or_at_random():
     from openpbr_fit._capture import SamplesMeta
 
     cfg = fitting.FitConfig()
-    meta = SamplesMeta(source="capture", width=40, height=40, lights_per_image=(1,) * 8)  # 8 images
-    samples = opf.Samples.from_arrays(*_samples_like(), image=np.repeat(np.arange(8), 1000), meta=meta)
+    many = cfg.search.heldout_images  # a capture of this many images holds out whole ones
+    meta = SamplesMeta(source="capture", width=20, height=20, lights_per_image=(1,) * many)
+    samples = opf.Samples.from_arrays(*_samples_like(400 * many), image=np.repeat(np.arange(many), 400), meta=meta)
     parts = fitting.split(samples, cfg)
     held_images = np.unique(np.asarray(parts.heldout.image))
-    assert list(held_images) == [2, 7]  # every fifth image from the third: other lights, whole
+    assert list(held_images) == list(range(2, many, 5))  # every fifth image from the third: other lights, whole
     assert len(parts.training) + len(parts.heldout) == len(samples)
     assert set(parts.train_index) | set(parts.heldout_index) == set(range(len(samples)))
+    few = SamplesMeta(source="capture", width=40, height=40, lights_per_image=(1,) * 8)  # 8 images: pixels
+    parts = fitting.split(opf.Samples.from_arrays(*_samples_like(), image=np.repeat(np.arange(8), 1000), meta=few),
+                          cfg)
+    assert len(np.unique(np.asarray(parts.heldout.image))) == 8 and 0.15 < len(parts.heldout) / 8000 < 0.25
     table = opf.Samples.from_arrays(*_samples_like())
     rows = fitting.split(table, cfg)
     assert 0.15 < len(rows.heldout) / len(table) < 0.25  # a fifth at random

@@ -56,9 +56,8 @@ def test_search_picks_the_true_structure(name):
         base = next(c for c in r.candidates if c.base == "dielectric")
         assert base.ends_search and base.whiteness.white and base.within_rounding is None  # (an EXR: no bound)
     if name == "srgb_png":
-        # the dielectric base fits to the 8-bit rounding; fitted without the two held-out images, it reproduces
-        # 98.9 % of all twelve images' values within their rounding (99.4 % when fitted on all twelve), short of
-        # the 99 % that ends the search, so the layers are tried, and none earns its place
+        # the dielectric base fits to the 8-bit rounding (over the training and the held-out pixels alike); where
+        # that falls just short of the share that ends the search, the layers are tried and none earns its place
         base = next(c for c in r.candidates if c.base == "dielectric")
         assert base.within_rounding >= ROUNDING_SHARE - 0.005 and base.rounding_excess <= LAYER_MIN_GAIN
         assert all(c.heldout_cost >= (1 - SEARCH.heldout_gain) * base.heldout_cost for c in r.candidates

@@ -30,8 +30,8 @@ from .._bsdf import MASKINGS, structure_of
 from ._config import FitConfig, NoiseConfig, RefineConfig, SearchConfig, StartsConfig, UncertaintyConfig
 from ._data import (WEIGHT_FLOOR, FitData, FitOptions, Log, Split, check_options, load, origin, prepare, resolved,
                     split)
-from ._noise import (MISFIT, Whiteness, chroma, direction_pairs, grazing_excess, layer_order, misfit_warning,
-                     neighbour_pairs, rounding, search_subset, whiteness)
+from ._noise import (MISFIT, Whiteness, chroma, direction_pairs, grazing_excess, joined_pairs, layer_order,
+                     misfit_warning, neighbour_pairs, rounding, search_subset, whiteness)
 from ._plausible import layer_problem, warnings_for
 from ._problem import (RESIDUALS, Chunks, Problem, Step, as_dtype_values, curvature, dx_du, floors, lm_run,
                        normal_equations, prediction, residual_of, residual_weighted, summed_curvature,
@@ -55,7 +55,7 @@ __all__ = [
     "split", "Split", "build_problem", "ProblemSetup", "Start", "FilmGrid", "layer_starts", "Problem", "Chunks",
     "normal_equations", "weights", "floors", "residual_of", "as_dtype_values",
     # the noise tests, the order of a round, the checks of a layer, the report's measures
-    "whiteness", "Whiteness", "neighbour_pairs", "direction_pairs", "search_subset", "rounding", "chroma",
+    "whiteness", "Whiteness", "neighbour_pairs", "direction_pairs", "joined_pairs", "search_subset", "rounding", "chroma",
     "grazing_excess", "layer_order", "misfit_warning", "layer_problem", "warnings_for", "metrics",
     # the kernels and the solve's pieces
     "lm_run", "Step", "curvature", "prediction", "dx_du", "summed_curvature", "summed_normal_equations",
@@ -145,7 +145,7 @@ def fit(
 def report(answer: Solution, candidates, d: FitData, parts: Split, samples, o: FitOptions, cfg: FitConfig,
            log: Log) -> FitResult:
     """The :class:`FitResult` of a solution: its metrics over every sample and over the held-out ones, the final
-    residual's noise test over the training samples, and a warning where the material does not reproduce the
+    residual's noise test over every sample, and a warning where the material does not reproduce the
     data to within their noise."""
     pred = np.zeros((len(samples), 3))
     pred[parts.train_index] = answer.predicted
@@ -154,10 +154,16 @@ def report(answer: Solution, candidates, d: FitData, parts: Split, samples, o: F
     overall, per_image = metrics(samples, np.asarray(samples.observed, dtype=float), pred)
     if d.heldout is not None:
         overall["heldout"] = metrics(d.heldout.samples, d.heldout.observed, answer.heldout_predicted)[0]
-    obs = d.observed
-    r_final = d.residual(answer.predicted)
-    white = whiteness(r_final, d.pairs_all, cfg.noise)
-    within = rounding(r_final, d.rounding_all)[0] if d.rounding_all is not None else None
+    # the final noise test over every sample, the held-out ones with their own neighbours and rounding bounds
+    obs, r_final, pairs, bound = d.observed, d.residual(answer.predicted), d.pairs_all, d.rounding_all
+    h = d.heldout
+    if h is not None:
+        pairs = joined_pairs(pairs, h.pairs, len(r_final))
+        bound = None if bound is None or h.rounding is None else np.concatenate([bound, h.rounding])
+        obs = np.concatenate([obs, h.observed])
+        r_final = np.concatenate([r_final, h.residual(answer.heldout_predicted)])
+    white = whiteness(r_final, pairs, cfg.noise)
+    within = rounding(r_final, bound)[0] if bound is not None else None
     warnings = list(answer.warnings)
     misfit = misfit_warning(r_final, obs, white, overall["relative_rmse"], within, o.weight_floor,
                             cfg.search.significance, cfg.noise, images=samples.meta.source == "capture")

@@ -48,7 +48,11 @@ class SearchConfig:
     """Samples seen at more than 60 degrees from the normal (cos below this) are the grazing views."""
     heldout_share: float = 0.2
     """This share of the samples is held out of every solve, to judge the candidates (measured.py): whole images of
-    a capture with 5 or more (every fifth, from the third), else samples at random."""
+    a capture with ``heldout_images`` or more (every fifth, from the third), else samples at random."""
+    heldout_images: int = 20
+    """A capture of this many images or more holds out whole images, one with fewer random pixels: on the 12-image
+    captures of data_synthetic, two held-out images left the coated capture's refine crawling at 3e-4 and the
+    8-bit capture short of its rounding test (98.9 % of values within rounding, not 99 %)."""
     heldout_gain: float = 0.02
     """A layer is kept only where it lowers the held-out cost by this fraction, and one whose removal raises it by
     less is removed (measured.py, reference_captures.py)."""

@@ -239,15 +239,16 @@ class Split(NamedTuple):
 
 
 def split(samples: Samples, cfg: FitConfig) -> Split:
-    """Holds out ``SearchConfig.heldout_share`` of the samples: for a capture of 5 or more images, whole images
-    (every fifth, from the third: other lights, not pixels between solved ones); else samples at random."""
+    """Holds out ``SearchConfig.heldout_share`` of the samples: for a capture of ``heldout_images`` or more images,
+    whole images (every fifth, from the third: other lights, not pixels between solved ones); else samples at
+    random."""
     share, n = cfg.search.heldout_share, len(samples)
     everything = Split(samples, None, np.arange(n), np.zeros(0, int))
     if share <= 0:
         return everything
     image = np.asarray(samples.image)
     images = np.unique(image)
-    if samples.meta.source == "capture" and len(images) >= 5:
+    if samples.meta.source == "capture" and len(images) >= cfg.search.heldout_images:
         step = max(2, int(round(1.0 / share)))
         held = np.isin(image, images[2::step])
     else:

@@ -25,7 +25,7 @@ import numpy as np
 from ._config import NoiseConfig, SearchConfig
 from ._structure import LAYERS
 
-__all__ = ["MISFIT", "Whiteness", "neighbour_pairs", "direction_pairs", "search_subset", "whiteness", "rounding", "chroma",
+__all__ = ["MISFIT", "Whiteness", "neighbour_pairs", "direction_pairs", "joined_pairs", "search_subset", "whiteness", "rounding", "chroma",
            "grazing_excess", "layer_order", "misfit_warning"]
 
 MISFIT = "the fit leaves a misfit that is not noise"
@@ -258,3 +258,10 @@ def misfit_warning(residual: np.ndarray, observed: np.ndarray, white: Optional[W
                  f"darker than {100 * floor:g} % of their channel's mean (a larger weight_floor, "
                  "--weight-floor, weighs them less)")
     return text
+
+
+def joined_pairs(pairs: Optional[np.ndarray], more: Optional[np.ndarray], offset: int) -> Optional[np.ndarray]:
+    """Two sets of neighbour pairs over concatenated samples (the second's indices shifted by ``offset``)."""
+    if more is None or len(more) == 0:
+        return pairs
+    return more + offset if pairs is None else np.concatenate([pairs, more + offset])

@@ -29,7 +29,7 @@ from .._bsdf import Structure, structure_of
 from .._reparam import Partition, as_python
 from ._config import FitConfig
 from ._data import FitData, FitOptions, Log, Origin
-from ._noise import chroma, grazing_excess, layer_order, rounding, whiteness
+from ._noise import chroma, grazing_excess, joined_pairs, layer_order, rounding, whiteness
 from ._plausible import layer_problem
 from ._problem import NO_PARTITION, Problem, summed_normal_equations, unpacked
 from ._result import Candidate
@@ -58,13 +58,6 @@ class Fitted:
     normal_at_u: Any = None
     released: Tuple[str, ...] = ()
     """Free parameters whose box is the released one (``._release``)."""
-
-
-def _joined(pairs: Optional[np.ndarray], more: Optional[np.ndarray], offset: int) -> Optional[np.ndarray]:
-    """Two sets of neighbour pairs over concatenated samples (the second's indices shifted by ``offset``)."""
-    if more is None or len(more) == 0:
-        return pairs
-    return more + offset if pairs is None else np.concatenate([pairs, more + offset])
 
 
 class _Plan(NamedTuple):
@@ -297,7 +290,7 @@ class Search:
         if h is not None:  # the held-out samples' residuals too, each with its own neighbours and bounds
             rh = h.chunks.join(summed_normal_equations(h.chunks.problems(part, s), u, "lm", so.max_steps, so.rtol,
                                                        so.atol, residuals=True)[3])
-            pairs = _joined(pairs, h.pairs, len(r))
+            pairs = joined_pairs(pairs, h.pairs, len(r))
             bound = None if bound is None or h.rounding is None else np.concatenate([bound, h.rounding])
             r = np.concatenate([r, rh])
         white = whiteness(r, pairs, self.cfg.noise)
