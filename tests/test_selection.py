@@ -190,3 +190,46 @@ def test_a_table_report_draws_slices_and_spheres(tmp_path, capsys):
         spec = oiio.ImageInput.open(str(report / name)).spec()
         assert spec.width > 300 and spec.height > 200, name
     assert json.loads((report / "report.json").read_text())["structure"] == "dielectric"
+
+
+def test_a_metal_fits_its_specular_weight(tmp_path):
+    """specular_weight scales a metal's whole F82 curve, so with base_color it sets the curve's shape: a bright
+    F0 scaled down reflects about the same at every angle, as measured metals do, where a dark F0 rises to 1 at
+    grazing.  A metal base fits it (held at 1 before, no metal fit could reproduce such a table)."""
+    dim = {"base_metalness": 1.0, "base_color": (0.95, 0.8, 0.5), "specular_weight": 0.4,
+           "specular_roughness": 0.3}
+    r = opf.fit(_table(tmp_path, "dim-metal", dim, seed=6), structure="metal", multistart=False)
+    assert "specular_weight" in r.free
+    assert r.parameters["specular_weight"] == pytest.approx(0.4, rel=0.02)
+    assert r.parameters["base_color"] == pytest.approx(dim["base_color"], rel=0.02)
+    assert r.metrics["relative_rmse"] < 1e-3
+    plastic = opf.fit(_table(tmp_path, "plain", GREY, seed=6), structure="dielectric", multistart=False)
+    assert "specular_weight" not in plastic.free  # degenerate with specular_ior for a dielectric
+
+
+def test_a_layer_the_refine_makes_implausible_falls_back_to_the_structure_it_extends(tmp_path):
+    """The search judges a layer on its subset; where the values after the refine make the layer one that does not
+    mean what it says (here a coat frozen black), the fit goes back to the structure without it and records why."""
+    from openpbr_fit._fit import Search, SequentialRunner, Start, fall_back, split
+    from openpbr_fit._fit._data import FitOptions, Log, check_options, origin, prepare, resolved
+    from openpbr_fit._fit._structure import Key
+
+    dark = dict(GREY, coat_weight=0.3, coat_color=(0.0, 0.0, 0.0), coat_roughness=0.1)
+    samples = opf.load_samples(_table(tmp_path, "dark-coat", dark, n=2000, seed=7))
+    cfg = fitting.FitConfig()
+    o = resolved(check_options(FitOptions("lm", "float32", 100, None, None, False, None, 0.01, "separable", "auto")),
+                 samples)
+    parts = split(samples, cfg)
+    start = origin(parts.training, None, {"coat_color": (0.0, 0.0, 0.0)}, ())
+    lines = []
+    search = Search(prepare(parts.training, o, cfg, parts.heldout), start, o, cfg, Log(lines.append),
+                    SequentialRunner(), lambda *a: None)
+    base = Key.of("dielectric", ())
+    search.candidate(base, start.start, [Start()], from_data=True)
+    coated = base.plus("coat")
+    search.candidate(coated, search.values_of(base), [Start({"coat_weight": 0.3})])
+    assert search.values_of(coated)["coat_weight"] >= 0.05
+    assert fall_back(search, coated, Log(lines.append)) == base
+    assert "near-black coat" in search.seen[coated].implausible and "after the refine" in search.seen[coated].implausible
+    assert any("back to dielectric" in line for line in lines)
+    assert fall_back(search, base, Log(None)) is None  # nothing left to fall back from

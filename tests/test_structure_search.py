@@ -478,7 +478,7 @@ def test_a_fixed_structure_with_a_film_takes_the_film_grid_too(gray_film):
 
 def test_a_narrow_metal_highlight_gets_honest_standard_errors(noisy_copper):
     """At roughness 0.02 the highlights are a few pixels and F0 trades against the roughness (and the F82
-    tint): JᵀJ's correlation form has an eigenvalue of about 1e-7, which float32 cannot resolve.  A
+    tint, and the specular_weight that scales the metal's whole Fresnel curve): JᵀJ's correlation form has an eigenvalue of about 1e-7, which float32 cannot resolve.  A
     pseudo-inverse cut relative to the roughness's curvature (10¹¹ times a colour's) gave base_color a
     standard error of 3e-5 at an error of 0.1; and the float32 solve stopped partway along that direction.
     The errors come from the highlights' few pixels, whose residuals' variance is about 50 times the mean
@@ -490,7 +490,8 @@ def test_a_narrow_metal_highlight_gets_honest_standard_errors(noisy_copper):
     assert np.all(se > 0.005), se
     assert np.all(np.abs(np.subtract(r.parameters["base_color"], truth["base_color"])) <= 3.0 * se)
     strongest = {frozenset((a.split("[")[0], b.split("[")[0])) for a, b, c in r.correlations if abs(c) > 0.99}
-    assert frozenset(("base_color", "specular_roughness")) in strongest, r.correlations
+    # a metal fits specular_weight, which scales F82 as a whole: without grazing views it trades against F0 most
+    assert frozenset(("base_color", "specular_weight")) in strongest, r.correlations
     # the float32 fit ends where a float64 fit does (its float64 polish), to a small part of its error
     r64 = opf.fit(noisy_copper, structure="metal", dtype="float64")
     np.testing.assert_allclose(r.parameters["base_color"], r64.parameters["base_color"], atol=0.05 * se.min())

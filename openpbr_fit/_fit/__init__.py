@@ -60,7 +60,7 @@ __all__ = [
     # the kernels and the solve's pieces
     "lm_run", "Step", "curvature", "prediction", "dx_du", "summed_curvature", "summed_normal_equations",
     "residual_weighted", "solve_in_pieces", "prepare_solve", "halving", "SolveOptions", "Run", "Trial", "covariance",
-    "floor_verdict", "release", "on_norm_top",
+    "floor_verdict", "release", "on_norm_top", "fall_back", "Search",
     # the runners
     "Round", "Seat", "SequentialRunner", "ThreadedRunner", "gather",
 ]
@@ -134,12 +134,32 @@ def fit(
         ready = kernels.start(search, key)  # the results' functions, built beside the refine
         chosen, refined = refine(search, key, chosen, ready, kernels)
         chosen = release(search, key, chosen)  # a base's IOR beyond its norm range where the data demand it
+        while structure == "auto" and (back := fall_back(search, key, log)) is not None:
+            ready.result()  # a layer that the refine made implausible: the structure it extended instead
+            key, ready = back, kernels.start(search, back)
+            chosen, refined = refine(search, key, search.seen[key], ready, kernels)
+            chosen = release(search, key, chosen)
         refined = refined or bool(chosen.released)  # (its JᵀJ is then over every sample)
         ready.result()
         precise = Precise(d, cfg)
         chosen, in_float64 = polish_if_unresolved(search, key, chosen, refined, precise)
         answer = solution(search, key, chosen, precise, in_float64)
     return report(answer, candidates, d, parts, samples, o, cfg, log)
+
+
+def fall_back(search: Search, key: Key, log: Log) -> Optional[Key]:
+    """The structure to fall back to where a layer of ``key`` does not do what its name says at the refined values
+    (the search checks its candidates on its subset only; the refine can take a fuzz's weight over the line):
+    ``key`` without that layer, where the search fitted it (else None, and the warnings say so)."""
+    values = search.values_of(key)
+    for layer in key.layers:
+        why = layer_problem(values, layer)
+        under = key.without(layer)
+        if why and under in search.seen and under in search.fitted:
+            search.refuse(key, why + " (after the refine)")
+            log.say(f"{key.label:40s} after the refine, {why}: back to {under.label}")
+            return under
+    return None
 
 
 def report(answer: Solution, candidates, d: FitData, parts: Split, samples, o: FitOptions, cfg: FitConfig,

@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
 import jax
@@ -118,6 +118,11 @@ class Search:
         with self._lock:
             self.over.set()
             return list(self.seen.values())
+
+    def refuse(self, key: Key, why: str) -> None:
+        """Record that the candidate of ``key`` is not kept, and why (its fit section says so)."""
+        with self._lock:
+            self.seen[key] = replace(self.seen[key], implausible=why)
 
     # -- one candidate --------------------------------------------------------------------------------
 
@@ -346,9 +351,9 @@ class Search:
 
     def _round(self, best: Candidate, parents: Sequence[Candidate], emitting: bool) -> Optional[Candidate]:
         """One layer round: every layer not yet in each parent, in the order :func:`layer_order` gives; the round's
-        best candidate by BIC among those that earn their layer over ``best`` (:meth:`beats`; with noise a
-        warm-started layer's longer solve alone can buy the BIC's margin, hence the least gain in cost), else
-        None."""
+        best candidate among those that earn their layer over ``best`` (:meth:`beats`; with noise a warm-started
+        layer's longer solve alone can buy the BIC's margin, hence the least gain in cost), else None.  The best
+        has the lowest held-out cost, or the lowest BIC where no samples are held out."""
         sc = self.cfg.search
         keys, tasks = [], []
         for parent in parents:
@@ -364,7 +369,10 @@ class Search:
             f"{keys[j].label:40s} stopped: a candidate queued before it reached the floor or the noise"))
         trials = [c for c in results if c is not None and not c.implausible
                   and self.beats(c.cost, c.bic, c.heldout_cost, best)]
-        return min(trials, key=lambda c: c.bic) if trials else None
+        # where samples are held out, the one that generalises best wins: under a misfit the subset's BIC prefers
+        # whichever layer fits the misfit (a dim metal under a blue fuzz for an acrylic), held-out samples do not
+        held = all(c.heldout_cost is not None for c in trials)
+        return min(trials, key=lambda c: c.heldout_cost if held else c.bic) if trials else None
 
     def _given(self, key: Key) -> Candidate:
         """A structure fitted as given: from every base start combined with its layers' own; a film as in the search,

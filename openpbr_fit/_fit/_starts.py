@@ -24,7 +24,7 @@ __all__ = ["FIXED_BY_DEFAULT", "UNOBSERVABLE_PREFIXES", "Estimates", "Start", "F
 
 FIXED_BY_DEFAULT = {
     "base_weight": "degenerate with base_color (only their product is observable)",
-    "specular_weight": "degenerate with specular_ior for a dielectric and with the colours for a metal",
+    "specular_weight": "degenerate with specular_ior for a dielectric; a metal base fits it",
     "emission_luminance": "degenerate with emission_color: estimated from the data, the colour is fitted",
     "coat_darkening": "barely observable in reflection; kept at its given value",
     "geometry_opacity": "not observable without a background behind the sample",
@@ -118,6 +118,8 @@ def free_for(values: Mapping[str, Any], base: str, user_free: Sequence[str], use
             free.append(n)
         elif n == "base_metalness":
             frozen[n] = f"structure: {base} base"
+        elif n == "specular_weight" and base == "metal":
+            free.append(n)  # scales F82(mu) as a whole: with base_color it sets the Fresnel curve's shape
         elif n in FIXED_BY_DEFAULT:
             frozen[n] = FIXED_BY_DEFAULT[n]
         elif n.startswith(UNOBSERVABLE_PREFIXES):
