@@ -117,7 +117,7 @@ U_LIMIT = 12.0
 """The solver keeps each entry of ``u`` within a box (see :meth:`Partition.box`): ``|u| <= U_LIMIT``
 for ``[0, 1]`` and ``[-1, 1]`` ranges and ``u >= -U_LIMIT`` for ``[0, inf)``, i.e. within ~6e-6
 of a closed bound; ``(0, inf)`` (IORs, the Abbe number) keeps x within its norm range (an IOR 1-3;
-see :func:`u_limits`).  Further out the map's derivative would underflow in float32 and a parameter
+see :func:`u_limits`), and so does a ``[0, inf)`` weight (specular_weight <= 1).  Further out the map's derivative would underflow in float32 and a parameter
 driven onto its bound by one long step could never come back; the last 6e-6 are closed by
 snapping."""
 
@@ -139,7 +139,11 @@ def u_limits(name: str, released: bool = False) -> Tuple[float, float]:
     if kind in ("unit", "symmetric"):
         return -U_LIMIT, U_LIMIT
     if kind == "nonnegative":
-        return -U_LIMIT, math.inf
+        # a weight beyond its norm top 1 adds energy: a metal's specular_weight of 1.5 traded another renderer's
+        # brushed-aluminium highlight for its dim pixels (image error 35 % where 5 % at 1)
+        spec = PARAMETERS[name]
+        top = math.log(math.expm1(spec.norm[1] / _scale(spec))) if name.endswith("_weight") and spec.norm else math.inf
+        return -U_LIMIT, top
     # IORs, the Abbe number: within the specification's norm range (an IOR 1-3): a solve cannot run off to a
     # dielectric of IOR 1e3 that mimics a conductor, nor park a film's or a coat's IOR at 6 to fit another
     # effect (measured tables, experiments/measured.py); the fit releases a base's IOR to twice that only where

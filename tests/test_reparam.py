@@ -134,6 +134,11 @@ def test_box_keeps_the_map_alive_and_the_solver_inside_it():
     hi_released = part.box(jnp.float32, released=("thin_film_ior",))[1]
     assert float(to_constrained("thin_film_ior", hi_released[k])) == pytest.approx(RELEASED_TOP * 3.0, rel=1e-6)
     assert float(hi_released[i]) == U_LIMIT  # nothing else moves
+    # a [0, inf) weight stays within its norm range: specular_weight above 1 adds energy
+    w = Partition.create({"specular_weight": 1.0}, free=["specular_weight"])
+    lo_w, hi_w = w.box(jnp.float32)
+    assert float(to_constrained("specular_weight", hi_w[0])) == pytest.approx(1.0, rel=1e-6)
+    assert float(to_constrained("specular_weight", w.pack({"specular_weight": 1.5})[0])) == pytest.approx(1.0, rel=1e-6)
     # inside the box the float32 derivative of the map is still far from underflow
     g = jax.grad(lambda u: to_constrained("coat_weight", u))(jnp.float32(U_LIMIT))
     assert 1e-7 < float(g) < 1e-4

@@ -73,6 +73,11 @@ def test_layers_that_do_not_mean_what_they_say():
     assert "limit" in fitting.layer_problem({**base, "thin_film_weight": 1.0, "thin_film_ior": 3.0}, "thin_film")
     assert "limit" in fitting.layer_problem({**base, "coat_weight": 1.0, "coat_ior": 3.0}, "coat")
     assert not fitting.layer_problem({**base, "coat_weight": 1.0, "coat_ior": 1.6}, "coat")
+    # a metal that reflects a few percent is a black surface's faint reflection (black obsidian's table)
+    metal = {**base, "base_metalness": 1.0, "base_color": (0.98, 0.94, 1.0)}
+    assert "near-black metal" in fitting.base_problem({**metal, "specular_weight": 0.002}, "metal")
+    assert not fitting.base_problem({**metal, "specular_weight": 0.2}, "metal")  # MERL nickel's
+    assert not fitting.base_problem({**base, "specular_weight": 0.002}, "dielectric")
     # the final material's values that call for a warning
     warned = fitting.warnings_for({**base, "specular_ior": 3.0, "thin_film_thickness": 1.4,
                                    "fuzz_weight": 0.8, "fuzz_color": (0.0, 0.01, 0.0)},

@@ -32,7 +32,7 @@ from ._data import (WEIGHT_FLOOR, FitData, FitOptions, Log, Split, check_options
                     split)
 from ._noise import (MISFIT, Whiteness, chroma, direction_pairs, grazing_excess, joined_pairs, layer_order,
                      misfit_warning, neighbour_pairs, rounding, search_subset, whiteness)
-from ._plausible import layer_problem, warnings_for
+from ._plausible import base_problem, layer_problem, warnings_for
 from ._problem import (RESIDUALS, Chunks, Problem, Step, as_dtype_values, curvature, dx_du, floors, lm_run,
                        normal_equations, prediction, residual_of, residual_weighted, summed_curvature,
                        summed_normal_equations, weights)
@@ -56,7 +56,7 @@ __all__ = [
     "normal_equations", "weights", "floors", "residual_of", "as_dtype_values",
     # the noise tests, the order of a round, the checks of a layer, the report's measures
     "whiteness", "Whiteness", "neighbour_pairs", "direction_pairs", "joined_pairs", "search_subset", "rounding", "chroma",
-    "grazing_excess", "layer_order", "misfit_warning", "layer_problem", "warnings_for", "metrics",
+    "grazing_excess", "layer_order", "misfit_warning", "layer_problem", "base_problem", "warnings_for", "metrics",
     # the kernels and the solve's pieces
     "lm_run", "Step", "curvature", "prediction", "dx_du", "summed_curvature", "summed_normal_equations",
     "residual_weighted", "solve_in_pieces", "prepare_solve", "halving", "SolveOptions", "Run", "Trial", "covariance",
@@ -139,6 +139,7 @@ def fit(
             key, ready = back, kernels.start(search, back)
             chosen, refined = refine(search, key, search.seen[key], ready, kernels)
             chosen = release(search, key, chosen)
+            candidates = search.candidates()  # (with the reason it fell back)
         refined = refined or bool(chosen.released)  # (its JᵀJ is then over every sample)
         ready.result()
         precise = Precise(d, cfg)
@@ -150,10 +151,12 @@ def fit(
 def fall_back(search: Search, key: Key, log: Log) -> Optional[Key]:
     """The structure to fall back to where a layer of ``key`` does not do what its name says at the refined values
     (the search checks its candidates on its subset only; the refine can take a fuzz's weight over the line):
-    ``key`` without that layer, where the search fitted it (else None, and the warnings say so)."""
+    ``key`` without that layer, where the search fitted it (else None, and the warnings say so).  A layer's IOR
+    that the refine takes to the solver's limit is warned of instead: black obsidian's coat did, and without the
+    coat its held-out error rose from 0.14 to 0.22."""
     values = search.values_of(key)
     for layer in key.layers:
-        why = layer_problem(values, layer)
+        why = layer_problem(values, layer, limits=False)
         under = key.without(layer)
         if why and under in search.seen and under in search.fitted:
             search.refuse(key, why + " (after the refine)")

@@ -13,7 +13,7 @@ import numpy as np
 from .._parameters import PARAMETERS
 from .._reparam import range_kind, to_constrained, u_limits
 
-__all__ = ["warnings_for", "layer_problem", "DARK", "DARK_WEIGHT", "THIN_FILM"]
+__all__ = ["warnings_for", "layer_problem", "base_problem", "DARK", "DARK_WEIGHT", "THIN_FILM"]
 
 DARK = 0.05
 """A colour whose largest channel is at most this is black for the layer checks."""
@@ -63,24 +63,35 @@ def warnings_for(values: Mapping[str, Any], free: Sequence[str], released: Seque
     return out
 
 
-def layer_problem(values: Mapping[str, Any], layer: str) -> str:
+def layer_problem(values: Mapping[str, Any], layer: str, limits: bool = True) -> str:
     """Why ``layer`` at ``values`` does not do what its name says ('' where it does): a fuzz or a coat that is
     near black at a weight of :data:`DARK_WEIGHT` or more (a darkening or an absorber, not a sheen or a clear
-    layer), a film thinner than :data:`THIN_FILM` (no interference), or an IOR of the layer on the solver's limit.  The search
-    does not keep such a layer: it stands in for an effect the structure does not have, and the fit then says
-    that the material does not reproduce the data instead (``misfit``)."""
+    layer), a film thinner than :data:`THIN_FILM` (no interference), or (``limits``) an IOR of the layer on the
+    solver's limit.  The search does not keep such a layer: it stands in for an effect the structure does not
+    have, and the fit then says that the material does not reproduce the data instead (``misfit``)."""
     if layer == "fuzz" and float(values["fuzz_weight"]) >= DARK_WEIGHT and max(values["fuzz_color"]) <= DARK:
         return "a near-black fuzz (it darkens grazing views)"
     if layer == "coat":
         if float(values["coat_weight"]) >= DARK_WEIGHT and max(values["coat_color"]) <= DARK:
             return "a near-black coat (it absorbs what it covers)"
-        if _on_limit("coat_ior", float(values["coat_ior"])):
+        if limits and _on_limit("coat_ior", float(values["coat_ior"])):
             return "the coat's IOR on the solver's limit"
     if layer == "thin_film" and float(values["thin_film_weight"]) > 0.0:
         if float(values["thin_film_thickness"]) < THIN_FILM:
             return "a film too thin to interfere"
-        if _on_limit("thin_film_ior", float(values["thin_film_ior"])):
+        if limits and _on_limit("thin_film_ior", float(values["thin_film_ior"])):
             return "the film's IOR on the solver's limit"
+    return ""
+
+
+def base_problem(values: Mapping[str, Any], base: str) -> str:
+    """Why the ``base`` at ``values`` is not what its name says ('' where it is): a metal that reflects at most
+    :data:`DARK` at normal incidence (specular_weight x base_weight x base_color) is a black surface's faint
+    reflection, not a metal's (black obsidian's table took a metal of weight 0.002 under a coat)."""
+    if base == "metal":
+        f0 = float(values["specular_weight"]) * float(values["base_weight"]) * max(values["base_color"])
+        if f0 <= DARK:
+            return f"a near-black metal (it reflects {100 * f0:.2g} % at normal incidence)"
     return ""
 
 

@@ -30,7 +30,7 @@ from .._reparam import Partition, as_python
 from ._config import FitConfig
 from ._data import FitData, FitOptions, Log, Origin
 from ._noise import chroma, grazing_excess, joined_pairs, layer_order, rounding, whiteness
-from ._plausible import layer_problem
+from ._plausible import base_problem, layer_problem
 from ._problem import NO_PARTITION, Problem, summed_normal_equations, unpacked
 from ._result import Candidate
 from ._rounds import Seat
@@ -239,8 +239,8 @@ class Search:
         added = set(key.layers) - set(parent.layers) if parent is not None else set()
         values = as_python(unpacked(best.setup.problem.partition, r.u))
         # every layer must still mean what it says (a fuzz added with a colour may turn black under a later layer)
-        odd = next((p for p in (layer_problem(values, layer) for layer in sorted(key.layers)) if p), "") \
-            if added else ""
+        odd = base_problem(values, key.base) or (
+            next((p for p in (layer_problem(values, layer) for layer in sorted(key.layers)) if p), "") if added else "")
         # the noise and rounding tests over more samples, for a candidate that the subset does not contradict and
         # that would be kept over its parent (a layer round's candidates)
         kept = parent is None or (not odd and self.beats(r.cost, bic, held, parent))
@@ -327,11 +327,13 @@ class Search:
         """(the better base, the bases the first layer round extends).  Metalness 0 is the specification's
         default: a metal must score better by the margin, and a dielectric already below the floor is kept.  The
         first round extends both bases (a metal under a thin film or coat can look less like a bare metal than
-        like a dielectric), the better one's extensions queued first, unless the worse is ``base_ratio`` worse."""
+        like a dielectric), the better one's extensions queued first, unless the worse is ``base_ratio`` worse or
+        is a metal in name only (:func:`._plausible.base_problem`)."""
         sc = self.cfg.search
         floor = [2.0 * b.cost / self.data.m_search <= self.data.variance_floor for b in bases]
-        best = bases[1] if bases[1].bic < bases[0].bic - sc.bic_margin and not floor[0] else bases[0]
-        parents = sorted(bases, key=lambda c: c.bic)
+        best = bases[1] if (bases[1].bic < bases[0].bic - sc.bic_margin and not floor[0]
+                            and not bases[1].implausible) else bases[0]
+        parents = sorted((b for b in bases if not b.implausible), key=lambda c: c.bic)  # (a near-black metal)
         parents = [c for c in parents if c.cost <= sc.base_ratio * parents[0].cost or c is parents[0]]
         return best, parents
 
