@@ -31,6 +31,7 @@ def _cmd_convert(args) -> int:
         staged = out.file(dst, "")
         material = Material.load(src)
         fill_text(staged, material.to_text(dst))
+        _check_interrupted()
         out.commit()
     print(f"wrote {dst}", file=sys.stderr)
     return 0
@@ -85,6 +86,7 @@ def _cmd_fit(args) -> int:
         t0 = time.perf_counter()
 
         def progress(msg):
+            _check_interrupted()
             if not args.quiet:
                 print(f"[{time.perf_counter() - t0:7.1f} s] {msg}", file=sys.stderr, flush=True)
 
@@ -100,6 +102,7 @@ def _cmd_fit(args) -> int:
             fill_text(staged_mtlx, result.material.to_text(args.mtlx))
         if staged_report is not None:
             write_report(result, staged_report)
+        _check_interrupted()
         out.commit()
     if not args.quiet:
         print(repr(result), file=sys.stderr)
@@ -234,8 +237,24 @@ INTERRUPTED = 130
 """Exit status after an interrupt (Ctrl-C: 128 + SIGINT) or SIGTERM (also 130: nothing was written)."""
 
 
-def _terminate(signum, frame):
+_SIGNALLED: List[int] = []
+"""The interrupts (SIGINT, SIGTERM) this process has received."""
+
+
+def _interrupt(signum, frame):
+    """An interrupt is recorded, then raised as KeyboardInterrupt.  Python ignores an exception raised in a
+    garbage-collector callback, and JAX runs one on every collection: an interrupt that lands there is lost
+    (a fit interrupted 2 s in ran to its end and wrote its outputs), so the record is checked again
+    (:func:`_check_interrupted`) before outputs are committed and at each progress line."""
+    _SIGNALLED.append(signum)
     raise KeyboardInterrupt
+
+
+def _check_interrupted() -> None:
+    """KeyboardInterrupt where this process was interrupted (in the main thread only: a worker's interrupt
+    would end its own task, not the command)."""
+    if _SIGNALLED and threading.current_thread() is threading.main_thread():
+        raise KeyboardInterrupt
 
 
 def main(argv: Optional[List[str]] = None) -> int:
@@ -245,7 +264,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _terminate)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, _interrupt)
     with warnings.catch_warnings():
         warnings.showwarning = _show_warning
         for category in (MaterialWarning, CaptureWarning, CacheWarning):

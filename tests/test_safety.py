@@ -316,6 +316,20 @@ def test_an_interrupt_exits_130_and_leaves_nothing(plastic, tmp_path):
     assert list(tmp_path.iterdir()) == []  # nothing staged is left either
 
 
+def test_an_interrupt_python_ignored_still_leaves_nothing(plastic, tmp_path, monkeypatch, capsys):
+    """An interrupt that lands in a garbage-collector callback (JAX runs one on every collection) raises
+    nowhere: Python ignores it.  The command's record of it stops the fit at its next progress line and
+    before any output is committed (a fit interrupted 2 s in had run to its end and written its outputs)."""
+    from openpbr_fit import _cli
+
+    monkeypatch.setattr(_cli, "_SIGNALLED", [signal.SIGINT])  # received, its KeyboardInterrupt ignored
+    out = tmp_path / "out"
+    out.mkdir()
+    assert main(["fit", str(plastic), "-o", str(out / "m.json"), "--mtlx", str(out / "m.mtlx")]) == 130
+    assert "interrupted; nothing was written" in capsys.readouterr().err
+    assert list(out.iterdir()) == []
+
+
 # ------------------------------------------------------------------------------------------ bad input
 
 def test_failures_become_one_line_and_exit_2(plastic, tmp_path, capsys):
