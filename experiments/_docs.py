@@ -26,6 +26,7 @@ SECTIONS: Dict[str, str] = {
     "stability": "fitting.md",
     "recovery": "fitting.md",
     "measured": "fitting.md",
+    "containment": "fitting.md",
     "fit-timing": "performance.md",
     "error-vs-runtime": "performance.md",
     "scaling": "performance.md",

@@ -70,9 +70,13 @@ def test_layers_that_do_not_mean_what_they_say():
     assert not fitting.layer_problem({**base, "fuzz_weight": 0.03, "fuzz_color": (0.0, 0.0, 0.0)}, "fuzz")
     assert "too thin" in fitting.layer_problem({**base, "thin_film_weight": 1.0, "thin_film_thickness": 0.03},
                                                "thin_film")
-    assert "limit" in fitting.layer_problem({**base, "thin_film_weight": 1.0, "thin_film_ior": 3.0}, "thin_film")
-    assert "limit" in fitting.layer_problem({**base, "coat_weight": 1.0, "coat_ior": 3.0}, "coat")
-    assert not fitting.layer_problem({**base, "coat_weight": 1.0, "coat_ior": 1.6}, "coat")
+    # a layer's IOR on the solver's limit is warned of, not refused
+    assert not fitting.layer_problem({**base, "coat_weight": 1.0, "coat_ior": 3.0}, "coat")
+    on_top = fitting.warnings_for({**base, "coat_weight": 1.0, "coat_ior": 3.0}, ["coat_ior"])
+    assert len(on_top) == 1 and "coat_ior ends at 3" in on_top[0] and "top" in on_top[0]
+    assert not fitting.warnings_for({**base, "coat_weight": 1.0, "coat_ior": 1.6}, ["coat_ior"])
+    assert "thin_film_ior ends at 3" in " ".join(fitting.warnings_for(
+        {**base, "thin_film_weight": 1.0, "thin_film_thickness": 0.4, "thin_film_ior": 3.0}, ["thin_film_ior"]))
     # a metal that reflects a few percent is a black surface's faint reflection (black obsidian's table)
     metal = {**base, "base_metalness": 1.0, "base_color": (0.98, 0.94, 1.0)}
     assert "near-black metal" in fitting.base_problem({**metal, "specular_weight": 0.002}, "metal")
@@ -104,6 +108,7 @@ def test_a_mismatch_gets_no_layer_that_stands_in_for_it(tmp_path):
     assert fuzz and any(c.implausible for c in fuzz), [(c.label, c.implausible) for c in fuzz]
     assert "fuzz" not in r.candidate.layers, r.candidate.label
     assert any(w.startswith(fitting.MISFIT) for w in r.warnings), r.warnings
+    _no_layer_fits_worse_than_its_parent(r)
     assert r.metrics["heldout"]["samples"] > 0.15 * r.samples_used
 
 
@@ -115,6 +120,21 @@ def test_a_real_layer_earns_its_place_on_held_out_samples(tmp_path):
     parent = next(c for c in r.candidates if c.label == "dielectric+anisotropic")
     assert chosen.heldout_cost < (1 - fitting.SearchConfig().heldout_gain) * parent.heldout_cost
     assert not any(w.startswith(fitting.MISFIT) for w in r.warnings), r.warnings  # a table's noise is noise
+    _no_layer_fits_worse_than_its_parent(r)
+
+
+def _no_layer_fits_worse_than_its_parent(r):
+    """A coat or fuzz candidate starts once at a faint weight of the layer, warm from its parent (nearly the
+    parent's own fit), so its cost ends at most at its parent's (chrome's metal+coat had ended at twice it)."""
+    by_label = {c.label: c for c in r.candidates}
+    pairs = 0
+    for c in r.candidates:
+        for layer in set(c.layers) & {"coat", "fuzz"}:
+            parent = by_label.get("+".join([c.base] + [x for x in c.layers if x != layer]))
+            if parent is not None and c.converged:
+                pairs += 1
+                assert c.cost <= 1.001 * parent.cost, (c.label, c.cost, parent.label, parent.cost)
+    assert pairs, [c.label for c in r.candidates]
 
 
 def test_an_ior_beyond_its_norm_range_only_where_the_held_out_samples_demand_it(tmp_path):

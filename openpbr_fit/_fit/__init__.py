@@ -156,7 +156,7 @@ def fall_back(search: Search, key: Key, log: Log) -> Optional[Key]:
     coat its held-out error rose from 0.14 to 0.22."""
     values = search.values_of(key)
     for layer in key.layers:
-        why = layer_problem(values, layer, limits=False)
+        why = layer_problem(values, layer)
         under = key.without(layer)
         if why and under in search.seen and under in search.fitted:
             search.refuse(key, why + " (after the refine)")

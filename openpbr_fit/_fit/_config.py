@@ -80,6 +80,11 @@ class StartsConfig:
     """fuzz_roughness starts of a fuzz candidate."""
     fresh_roughness: Tuple[float, ...] = (0.25, 0.8)
     """specular_roughness of a coat's or fuzz's starts fresh from the data (besides the ones warm from the parent)."""
+    faint_weight: float = 0.03
+    """A coat or fuzz candidate whose starts all end costlier than the structure it extends is solved once more,
+    warm from that parent with the layer at this weight (measured.py: every start of chrome's metal+coat had
+    ended at twice its metal's cost, in a near-black metal under the coat; layer_order.py: screened with the
+    other starts, this one won the noise-free carpaint's coat and left it short of the floor)."""
     layer_weights: Tuple[Tuple[str, float], ...] = (
         ("coat_weight", 0.5), ("fuzz_weight", 0.5), ("thin_film_weight", 0.7), ("specular_roughness_anisotropy", 0.3))
     """The weight a layer starts at when its candidate adds it (parameter, value)."""

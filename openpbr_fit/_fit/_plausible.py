@@ -63,24 +63,22 @@ def warnings_for(values: Mapping[str, Any], free: Sequence[str], released: Seque
     return out
 
 
-def layer_problem(values: Mapping[str, Any], layer: str, limits: bool = True) -> str:
+def layer_problem(values: Mapping[str, Any], layer: str) -> str:
     """Why ``layer`` at ``values`` does not do what its name says ('' where it does): a fuzz or a coat that is
     near black at a weight of :data:`DARK_WEIGHT` or more (a darkening or an absorber, not a sheen or a clear
-    layer), a film thinner than :data:`THIN_FILM` (no interference), or (``limits``) an IOR of the layer on the
-    solver's limit.  The search does not keep such a layer: it stands in for an effect the structure does not
-    have, and the fit then says that the material does not reproduce the data instead (``misfit``)."""
+    layer), or a film thinner than :data:`THIN_FILM` (no interference).  The search does not keep such a layer:
+    it stands in for an effect the structure does not have, and the fit then says that the material does not
+    reproduce the data instead (``misfit``).  A layer's IOR on the solver's limit (the top of its norm range) is
+    warned of (:func:`warnings_for`), not refused: MERL nickel's coat at an IOR of 3 lowered the held-out error
+    from 0.17 to 0.14 (measured.py)."""
     if layer == "fuzz" and float(values["fuzz_weight"]) >= DARK_WEIGHT and max(values["fuzz_color"]) <= DARK:
         return "a near-black fuzz (it darkens grazing views)"
     if layer == "coat":
         if float(values["coat_weight"]) >= DARK_WEIGHT and max(values["coat_color"]) <= DARK:
             return "a near-black coat (it absorbs what it covers)"
-        if limits and _on_limit("coat_ior", float(values["coat_ior"])):
-            return "the coat's IOR on the solver's limit"
     if layer == "thin_film" and float(values["thin_film_weight"]) > 0.0:
         if float(values["thin_film_thickness"]) < THIN_FILM:
             return "a film too thin to interfere"
-        if limits and _on_limit("thin_film_ior", float(values["thin_film_ior"])):
-            return "the film's IOR on the solver's limit"
     return ""
 
 
@@ -93,12 +91,6 @@ def base_problem(values: Mapping[str, Any], base: str) -> str:
         if f0 <= DARK:
             return f"a near-black metal (it reflects {100 * f0:.2g} % at normal incidence)"
     return ""
-
-
-def _on_limit(name: str, value: float) -> bool:
-    lim = _limits(name)
-    return lim is not None and (math.isclose(value, lim[1], rel_tol=1e-3)
-                                or (lim[0] > PARAMETERS[name].range[0] and math.isclose(value, lim[0], rel_tol=1e-3)))
 
 
 def _layer_warnings(values: Mapping[str, Any], free: Sequence[str]) -> List[str]:

@@ -35,8 +35,8 @@ from ._problem import NO_PARTITION, Problem, summed_normal_equations, unpacked
 from ._result import Candidate
 from ._rounds import Seat
 from ._solve import SolveOptions, Trial, prepare_solve, solve_starts
-from ._starts import (FILM_GRID, FilmGrid, ProblemSetup, Start, base_starts, film_starts, free_for, layer_starts,
-                      layer_values, problem_at, structure_starts)
+from ._starts import (FILM_GRID, FilmGrid, ProblemSetup, Start, base_starts, faint_start, film_starts, free_for,
+                      layer_starts, layer_values, problem_at, structure_starts)
 from ._structure import LAYERS, Key, parse
 
 __all__ = ["Fitted", "Search", "solve_options", "floor_verdict"]
@@ -166,10 +166,12 @@ class Search:
         return starts
 
     def candidate(self, key: Key, warm: Mapping[str, Any], starts, *, from_data: bool = False,
-                  seat: Optional[Seat] = None, parent: Optional[Candidate] = None) -> Optional[Candidate]:
+                  seat: Optional[Seat] = None, parent: Optional[Candidate] = None,
+                  rescue: Optional[Start] = None) -> Optional[Candidate]:
         """One candidate structure on the search's subset, solved from its starts and scored; ``seat``: its place in
-        its layer round (None for the bases); ``parent``: the structure it extends.  None: skipped or stopped
-        because one queued before it reached the floor, or recorded after the search was over."""
+        its layer round (None for the bases); ``parent``: the structure it extends; ``rescue``: a start solved
+        only where every one of ``starts`` ends costlier than the parent (:func:`faint_start`).  None: skipped or
+        stopped because one queued before it reached the floor, or recorded after the search was over."""
         with jax.enable_x64(self.o.dtype == "float64"):  # (thread-local: the runner's threads need it too)
             if key in self.seen:
                 return self.seen[key]
@@ -186,6 +188,14 @@ class Search:
             best = solve_starts(plan.setups, self.so, label=key.label, say=self.log.say, cancelled=cancelled,
                                 on_cost=watch, at_floor=floor_cost if self.data.coarse else None,
                                 first_call=self.log.first_call)
+            if rescue is not None and parent is not None and not cancelled() and best.run.cost > parent.cost:
+                # every start ended costlier than the parent: once more, from the parent at a faint layer
+                again = self.plan(key, warm, [rescue], from_data, self.data.search, False)
+                other = solve_starts(again.setups, self.so, label=key.label + " (faint start)", say=self.log.say,
+                                     cancelled=cancelled, on_cost=watch, at_floor=None,
+                                     first_call=self.log.first_call)
+                if other.run.cost < best.run.cost:
+                    plan, best = again, other
             if self.over.is_set():
                 return None  # a straggler of a finished round: its result is not used
             cand, normal_all = self._score(key, best, plan, seat, parent, cancelled, time.perf_counter() - t0)
@@ -364,9 +374,10 @@ class Search:
             for layer in layer_order(parent.chroma, LAYERS, parent.grazing_excess, sc):
                 if layer not in parent.layers and (layer != "emission" or emitting):
                     starts = layer_starts(layer, self.cfg.starts, self.o.multistart)
+                    faint = faint_start(layer, self.cfg.starts, self.o.multistart)
                     keys.append(pkey.plus(layer))
-                    tasks.append(lambda seat, k=keys[-1], w=warm, st=starts, p=parent:
-                                 self.candidate(k, w, st, seat=seat, parent=p))
+                    tasks.append(lambda seat, k=keys[-1], w=warm, st=starts, p=parent, f=faint:
+                                 self.candidate(k, w, st, seat=seat, parent=p, rescue=f))
         results = self.runner.round(tasks, lambda j: self.log.say(
             f"{keys[j].label:40s} stopped: a candidate queued before it reached the floor or the noise"))
         trials = [c for c in results if c is not None and not c.implausible

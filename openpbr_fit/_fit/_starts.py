@@ -19,8 +19,8 @@ from ._problem import Problem, as_dtype_values, floor_columns, floors, packed, p
 from ._structure import LAYERS, LAYER_WEIGHT, Key, parse
 
 __all__ = ["FIXED_BY_DEFAULT", "UNOBSERVABLE_PREFIXES", "Estimates", "Start", "FilmGrid", "FILM_GRID", "estimates",
-           "clip_start", "layer_values", "free_for", "base_starts", "layer_starts", "structure_starts", "film_starts",
-           "ProblemSetup", "problem_at", "build_problem"]
+           "clip_start", "layer_values", "free_for", "base_starts", "layer_starts", "faint_start", "structure_starts",
+           "film_starts", "ProblemSetup", "problem_at", "build_problem"]
 
 FIXED_BY_DEFAULT = {
     "base_weight": "degenerate with base_color (only their product is observable)",
@@ -186,6 +186,16 @@ def layer_starts(layer: str, cfg: StartsConfig, multistart: bool = True) -> Star
     if own is None:
         return [Start()]
     return own + [Start(dict(s.values, specular_roughness=r), fresh=True) for s in own for r in cfg.fresh_roughness]
+
+
+def faint_start(layer: str, cfg: StartsConfig, multistart: bool = True) -> Optional[Start]:
+    """The start of a coat or fuzz candidate at a faint weight of its layer, warm from its parent: nearly the
+    parent's own fit, so that a solve from it ends at most at the parent's cost (``StartsConfig.faint_weight``);
+    None for the other layers."""
+    own = _own_starts(layer, cfg) if multistart else None
+    if own is None:
+        return None
+    return Start(dict(own[len(own) // 2].values, **{LAYER_WEIGHT[layer]: cfg.faint_weight}))
 
 
 def structure_starts(key: Key, cfg: StartsConfig, multistart: bool) -> List[Start]:
