@@ -6,8 +6,10 @@ Every table in ``../shared/measured`` (a folder per material holding ``samples.n
 PATHs given: such folders, folders of them, ``.npz`` / ``.csv`` tables or MERL ``.binary`` files (a file without a
 held-out table beside it is judged on a random fifth of its own rows, left out of the fit).  For each material:
 
-* ``openpbr_fit.fit`` with its defaults on the samples (time included, in a fresh process per material's first
-  fit: the compile cache starts empty once for the whole run);
+* ``openpbr_fit.fit`` with its defaults on the samples, in this process (later tables reuse the functions
+  earlier ones compiled), for the errors;
+* the user's time: ``openpbr-fit fit`` on the table's file in fresh processes, cold (an empty compile cache of
+  its own) and then warm (that cache filled);
 * the simple model: Lambert + isotropic GGX (diffuse RGB, specular RGB, roughness; 7 parameters, no Fresnel,
   separable Smith masking) fitted with ``scipy.optimize.least_squares`` (trust-region reflective, from three
   roughness starts) twice, on the fitter's relative residuals and on log-compressed ones;
@@ -49,6 +51,7 @@ class Table:
     name: str
     samples: object
     heldout: object
+    path: Path  # the file the command line fits (for a file split here: the whole file)
 
 
 # ------------------------------------------------------------------------------------------ the data
@@ -64,12 +67,13 @@ def tables(paths: List[str]) -> List[Table]:
             samples = opf.load_samples(root)
             rng = np.random.default_rng(0)
             test = rng.random(len(samples)) < 0.2
-            found.append(Table(root.stem, samples.select(np.flatnonzero(~test)), samples.select(np.flatnonzero(test))))
+            found.append(Table(root.stem, samples.select(np.flatnonzero(~test)), samples.select(np.flatnonzero(test)),
+                               root))
             continue
         for s in sorted(root.rglob("samples.npz")):
             held = s.with_name("heldout.npz")
             found.append(Table(s.parent.name, opf.load_table(s),
-                               opf.load_table(held) if held.exists() else None))
+                               opf.load_table(held) if held.exists() else None, s))
     return found
 
 
@@ -143,6 +147,28 @@ def openpbr_prediction(result, samples) -> np.ndarray:
                         np.asarray(samples.wi, float)[:, 0]) * np.asarray(samples.illuminance, float)[:, 0]
 
 
+def command_line_time(table: Table, options: Dict[str, object]) -> Tuple[float, float, str]:
+    """(cold, warm wall seconds, structure) of ``openpbr-fit fit`` on the table's file: two fresh processes
+    sharing a compile cache that starts empty (``OPENPBR_FIT_CACHE_DIR``)."""
+    import os
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="measured-") as tmp:
+        env = dict(os.environ, OPENPBR_FIT_CACHE_DIR=str(Path(tmp) / "cache"))
+        out, walls = Path(tmp) / "fit.json", []
+        extra = [f"--{k}={v}" for k, v in options.items()]
+        for _ in range(2):
+            out.unlink(missing_ok=True)
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-m", "openpbr_fit", "fit", str(table.path), "-o", str(out),
+                                   "--quiet"] + extra, env=env, capture_output=True, text=True)
+            walls.append(time.perf_counter() - t0)
+            if proc.returncode not in (0, 3) or not out.exists():
+                raise RuntimeError(f"{table.path}: fit failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
+        return walls[0], walls[1], json.loads(out.read_text())["fit"]["structure"]
+
+
 def measure(table: Table, options: Dict[str, object]) -> Dict[str, object]:
     import openpbr_fit as opf
 
@@ -171,6 +197,7 @@ def measure(table: Table, options: Dict[str, object]) -> Dict[str, object]:
         row[f"simple_{residual}_log"] = log_rmse(p, obs)
         row[f"simple_{residual}_s"] = round(time.perf_counter() - t1, 2)
         row[f"simple_{residual}_x"] = json.dumps([round(float(c), 5) for c in x])
+    row["cold_s"], row["warm_s"], row["cli_structure"] = command_line_time(table, options)
     row["simple_rel"] = min(row["simple_relative_rel"], row["simple_log_rel"])
     row["simple_log"] = min(row["simple_relative_log"], row["simple_log_log"])
     row["beats_rel"] = row["heldout_rel"] <= row["simple_rel"]
@@ -180,7 +207,8 @@ def measure(table: Table, options: Dict[str, object]) -> Dict[str, object]:
 
 # ------------------------------------------------------------------------------------------ outputs
 
-COLUMNS = ("material", "samples", "heldout", "structure", "wall_s", "compile_s", "train_rel", "heldout_rel",
+COLUMNS = ("material", "samples", "heldout", "structure", "wall_s", "compile_s", "cold_s", "warm_s", "cli_structure",
+           "train_rel", "heldout_rel",
            "heldout_log", "simple_relative_rel", "simple_relative_log", "simple_log_rel", "simple_log_log",
            "simple_rel", "simple_log", "beats_rel", "beats_log", "warnings", "simple_relative_s", "simple_log_s",
            "simple_relative_x", "simple_log_x", "parameters", "candidates")
@@ -192,21 +220,26 @@ def summary(rows: List[dict]) -> str:
     return ("| on held-out directions | OpenPBR fit | Lambert + GGX |\n|---|---|---|\n"
             f"| median relative RMSE | {med('heldout_rel'):.3f} | {med('simple_rel'):.3f} |\n"
             f"| median log RMSE | {med('heldout_log'):.3f} | {med('simple_log'):.3f} |\n"
-            f"| tables where OpenPBR's error is at most the simple model's, in both | {both} of {len(rows)} | |")
+            f"| tables where OpenPBR's error is at most the simple model's, in both | {both} of {len(rows)} | |\n"
+            f"| median time of a fit, `openpbr-fit fit` cold / warm | {med('cold_s'):.1f} s / {med('warm_s'):.1f} s "
+            f"| {med('simple_relative_s') + med('simple_log_s'):.1f} s (both scipy fits) |")
 
 
 def markdown(rows: List[dict], total: float) -> str:
-    head = ("| material | chosen structure | wall (compile) | held-out rel. RMSE: OpenPBR / simple | "
+    head = ("| material | chosen structure | `openpbr-fit fit` cold / warm | held-out rel. RMSE: OpenPBR / simple | "
             "held-out log RMSE: OpenPBR / simple | warnings |\n|---|---|---|---|---|---|")
     body = []
     for r in rows:
         mark = lambda ok: "" if ok else " ✗"  # noqa: E731
-        body.append(f"| {r['material']} | {r['structure']} | {r['wall_s']:.1f} s ({r['compile_s']:.1f} s) | "
+        other = "" if r["cli_structure"] == r["structure"] else f" (there: {r['cli_structure']})"
+        body.append(f"| {r['material']} | {r['structure']} | {r['cold_s']:.1f} s / {r['warm_s']:.1f} s{other} | "
                     f"{r['heldout_rel']:.3f} / {r['simple_rel']:.3f}{mark(r['beats_rel'])} | "
                     f"{r['heldout_log']:.3f} / {r['simple_log']:.3f}{mark(r['beats_log'])} | {r['warnings']} |")
     return (summary(rows) + f"\n\nWritten by `python experiments/measured.py` ({len(rows)} tables, {total:.0f} s in "
             "all, 2 CPU cores). Each material is fitted with `openpbr_fit.fit`'s defaults on its `samples.npz` and "
-            "judged on `heldout.npz`, directions it did not see. The simple model is Lambert + isotropic GGX "
+            "judged on `heldout.npz`, directions it did not see. The time is what a user waits for "
+            "`openpbr-fit fit samples.npz` in a fresh process: cold (an empty compile cache: tracing and compiling "
+            "every structure the search tries) and warm (the same fit again). The simple model is Lambert + isotropic GGX "
             "(7 parameters) fitted with scipy on the fitter's relative residuals and on log-compressed ones; the "
             "better of the two in each metric is shown (✗: OpenPBR's error is the larger).\n\n" + head + "\n"
             + "\n".join(body))

@@ -212,7 +212,8 @@ def polish_if_unresolved(search: Search, key: Key, best: Candidate, refined: boo
     """(the candidate, whether its covariance must come from float64): a float32 ``lm`` fit whose JᵀJ (over every
     sample) leaves a direction unresolved among the parameters that pass the undetermined test's linear screen
     is polished by float64 LM steps (the others, such as a base's lobe hidden under a coat, are judged by the
-    range scan); the polished u is kept where its cost is no higher."""
+    range scan); the polished u is kept where its cost is no higher.  A misfit that is not noise is not polished
+    (``RefineConfig.polish_misfit``), though its covariance comes from float64."""
     d, o, log = search.data, search.o, search.log
     f = search.fitted[key]
     part, u = f.partition, f.u
@@ -222,6 +223,10 @@ def polish_if_unresolved(search: Search, key: Key, best: Candidate, refined: boo
     if not (o.dtype == "float32" and o.solver == "lm" and jtj_all is not None and part.size and unresolved_in_float32(
             part, u, jtj_all, search.values_of(key), d.m, search.cfg)):
         return best, False
+    c, m = search.seen.get(key), (d.m if refined else d.m_search)
+    if c is not None and not c.ends_search and 2.0 * best.cost / m > search.cfg.refine.polish_misfit ** 2:
+        log.say(f"{best.label + ' (float64)':40s} not polished: a misfit that is not noise bounds the values")
+        return best, True
     tp = time.perf_counter()
     u64, cost64, cost_start, n64, ok64 = precise.polish(part, f.structure, u, f.released)
     if math.isfinite(cost64) and cost64 <= cost_start:
