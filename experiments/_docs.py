@@ -28,6 +28,7 @@ SECTIONS: Dict[str, str] = {
     "measured": "fitting.md",
     "containment": "fitting.md",
     "fit-timing": "performance.md",
+    "fit-time-breakdown": "performance.md",
     "error-vs-runtime": "performance.md",
     "scaling": "performance.md",
 }

@@ -50,6 +50,8 @@ _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 _LOAD_LOCK = threading.Lock()
 _SPANS: list = []
 """(start, end, 'build'|'load') of every build and load, perf_counter seconds (see :func:`spans`)."""
+_PHASES: list = []
+"""(start, end, 'trace'|'lower'|'compile') of every build's three stages (see :func:`phases`)."""
 FORMAT = 4
 """Bumped when the layout of an entry changes (4: see :mod:`openpbr_fit._cache`)."""
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
@@ -125,6 +127,12 @@ def spans(since: float = float("-inf")):
     """(start, end, kind) of the builds (trace, lower, compile) and loads since ``since``
     (``time.perf_counter()`` seconds), kind 'build' or 'load'."""
     return [x for x in list(_SPANS) if x[0] >= since]
+
+
+def phases(since: float = float("-inf")):
+    """(start, end, stage) of the builds' stages since ``since``, stage 'trace' (Python to a jaxpr), 'lower' (to
+    StableHLO) or 'compile' (XLA)."""
+    return [x for x in list(_PHASES) if x[0] >= since]
 
 
 @functools.lru_cache(maxsize=1)
@@ -318,13 +326,18 @@ class CachedJit:
             with _threads.building():
                 with _threads.turn(self._light):
                     _threads.check_cancelled()
+                    t_trace = time.perf_counter()
                     traced = jax.jit(flat).trace(*leaves)
+                    t_lower = time.perf_counter()
                     _threads.check_cancelled()
                     lowered = traced.lower()
+                    _PHASES.extend([(t_trace, t_lower, "trace"), (t_lower, time.perf_counter(), "lower")])
                 _threads.check_cancelled()
+                t_compile = time.perf_counter()
                 with _not_into_persistent_cache():
                     compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
                                              lowered.compile)
+                _PHASES.append((t_compile, time.perf_counter(), "compile"))
         finally:
             _SPANS.append((t0, time.perf_counter(), "build"))
         return _Entry(compiled, box[0])

@@ -145,6 +145,12 @@ def test_prepared_solves_are_the_ones_the_solves_run(problem_parts, tmp_path):
         fitting.prepare_solve(whole, u0, options)
         _solvers.prepare_summed(u0, rtol=1e-5, box=box, diag_floor=diag_floor)
         assert [k for _, _, k in _aot.spans(t0)] == ["build"] * 3
+        # each build's span holds its three stages, one after the other
+        stages = _aot.phases(t0)
+        for start, end, _ in _aot.spans(t0):
+            inside = sorted((a, b, k) for a, b, k in stages if start <= a <= b <= end)
+            assert [k for _, _, k in inside] == ["trace", "lower", "compile"]
+            assert all(b1 <= a2 for (_, b1, _), (a2, _, _) in zip(inside, inside[1:]))
         t1 = time.perf_counter()
         fitting.solve_in_pieces(whole, u0, 20, "lm", options, None, lambda _: None)
         problems = chunks.problems(part, whole.structure)
