@@ -157,12 +157,6 @@ def u_limits(name: str, released: bool = False) -> Tuple[float, float]:
         math.log((RELEASED_TOP if released else 1.0) * spec.norm[1])
 
 
-def releasable(name: str) -> bool:
-    """Whether the box of ``name`` is its norm range, narrower than its range (IORs, the Abbe number)."""
-    spec = PARAMETERS[name]
-    return range_kind(spec) == "positive" and bool(spec.norm)
-
-
 def closed_bounds(name: str) -> Tuple[Optional[float], Optional[float]]:
     """The finite closed bounds of a parameter (None where a side is open or infinite)."""
     spec = PARAMETERS[name]

@@ -121,7 +121,6 @@ def origin(samples: Samples, init, freeze: Optional[Mapping[str, Any]], free: Se
     return Origin(start, estimates(samples), freeze, tuple(free), init is None and "base_color" not in freeze)
 
 
-@dataclass
 class HeldOut:
     """Samples held out of every solve, as chunks of the search subset's shape (so that a candidate's compiled
     solve evaluates them: its cost at u, one step of budget 1 per chunk), and their residuals' host data."""

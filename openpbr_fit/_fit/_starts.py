@@ -15,7 +15,7 @@ from .._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from .._reparam import Partition
 from ._config import StartsConfig
 from .._aot import device_array
-from ._problem import Problem, as_dtype_values, floor_columns, floors, packed, prediction, residual_of, weights
+from ._problem import FLOOR_COLUMN, Problem, as_dtype_values, floor_columns, floors, packed, prediction, residual_of, weights
 from ._structure import LAYERS, LAYER_WEIGHT, Key, parse
 
 __all__ = ["FIXED_BY_DEFAULT", "UNOBSERVABLE_PREFIXES", "Estimates", "Start", "FilmGrid", "FILM_GRID", "estimates",
@@ -225,8 +225,8 @@ def film_starts(problem: Problem, values: Mapping[str, Any], dtype, neutral: Map
                                  "thin_film_thickness": device_array(d, dtype)})
             for n, d in grid]  # all dispatched, then read
     obs, weight = np.asarray(problem.observed, dtype=float), np.asarray(problem.weight, dtype=float)
-    floored = {k: np.asarray(getattr(problem, k), dtype=float) for k in ("shift", "blend")
-               if getattr(problem, k) is not None}
+    floored = {k: np.asarray(getattr(problem, k), dtype=float) for k in FLOOR_COLUMN.values()
+               if k is not None and getattr(problem, k) is not None}
     costs = np.array([0.5 * np.sum(residual_of(np.asarray(r, dtype=float), obs, weight, **floored) ** 2)
                       for r in rows])
     optical = grid[:, 0] * grid[:, 1]
