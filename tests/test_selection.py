@@ -258,3 +258,18 @@ def test_a_layer_the_refine_makes_implausible_falls_back_to_the_structure_it_ext
     assert "near-black coat" in search.seen[coated].implausible and "after the refine" in search.seen[coated].implausible
     assert any("back to dielectric" in line for line in lines)
     assert fall_back(search, base, Log(None)) is None  # nothing left to fall back from
+
+
+def test_a_freed_metalness_builds_both_lobes_and_is_recovered(tmp_path):
+    """``free=("base_metalness",)`` on a fixed metal or dielectric structure: the metalness starts off its bound,
+    so the fit builds the dielectric lobe beside the metal one and frees the parameters it makes relevant.  It
+    used to stay exactly at its start (0.98 on a metal base, 0.02 on a dielectric one), with no word: the lobe
+    that would have let it move was left out of the model."""
+    truth = {"base_color": (0.8, 0.6, 0.3), "base_metalness": 0.5, "specular_roughness": 0.3}
+    path = _table(tmp_path, "half_metal", truth, n=3000, seed=4)
+    for structure in ("metal", "dielectric"):
+        r = opf.fit(path, structure=structure, free=("base_metalness",), multistart=False)
+        assert r.structure.metal and r.structure.dielectric, structure
+        assert "base_metalness" in r.free and "specular_ior" in r.free, r.free
+        assert abs(r.parameters["base_metalness"] - 0.5) < 1e-3, (structure, r.parameters["base_metalness"])
+        assert r.metrics["relative_rmse"] < 1e-4, (structure, r.metrics)

@@ -25,7 +25,7 @@ from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Seq
 import jax
 import numpy as np
 
-from .._bsdf import Structure, structure_of
+from .._bsdf import Structure
 from .._reparam import Partition, as_python
 from ._config import FitConfig
 from ._data import FitData, FitOptions, Log, Origin
@@ -35,8 +35,8 @@ from ._problem import NO_PARTITION, Problem, summed_normal_equations, unpacked
 from ._result import Candidate
 from ._rounds import Seat
 from ._solve import SolveOptions, Trial, prepare_solve, solve_starts
-from ._starts import (FILM_GRID, FilmGrid, ProblemSetup, Start, base_starts, faint_start, film_starts, free_for,
-                      layer_starts, layer_values, problem_at, structure_starts)
+from ._starts import (FILM_GRID, FilmGrid, ProblemSetup, Start, base_starts, faint_start, film_starts,
+                      free_and_structure, layer_starts, layer_values, problem_at, structure_starts)
 from ._structure import LAYERS, Key, parse
 
 __all__ = ["Fitted", "Search", "solve_options", "floor_verdict"]
@@ -133,8 +133,7 @@ class Search:
         g = self.origin
         values0 = layer_values(key, warm, g.est, from_data and g.colours_from_data, self.cfg.starts)
         values0.update({k: g.start[k] for k in g.freeze})
-        fr, frozen_why = free_for(values0, key.base, g.free, tuple(g.freeze))
-        s = structure_of(values0).with_masking(self.o.masking)
+        fr, frozen_why, s = free_and_structure(values0, key.base, g.free, tuple(g.freeze), self.o.masking)
         if isinstance(starts, FilmGrid):
             starts = self._film_starts(values0, fr, s, arrays, leads)
         unique: Dict[Tuple, Start] = {}  # the overrides that apply to this candidate's free parameters, each once

@@ -19,7 +19,7 @@ from ._problem import FLOOR_COLUMN, Problem, as_dtype_values, floor_columns, flo
 from ._structure import LAYERS, LAYER_WEIGHT, Key, parse
 
 __all__ = ["FIXED_BY_DEFAULT", "UNOBSERVABLE_PREFIXES", "Estimates", "Start", "FilmGrid", "FILM_GRID", "estimates",
-           "clip_start", "layer_values", "free_for", "base_starts", "layer_starts", "faint_start", "structure_starts",
+           "clip_start", "started", "layer_values", "free_for", "free_and_structure", "base_starts", "layer_starts", "faint_start", "structure_starts",
            "film_starts", "ProblemSetup", "problem_at", "build_problem"]
 
 FIXED_BY_DEFAULT = {
@@ -251,12 +251,32 @@ class ProblemSetup(NamedTuple):
     u0: Any
 
 
+def started(values: Mapping[str, Any], free: Sequence[str]) -> Dict[str, Any]:
+    """``values`` as a solve starts from them: the ``free`` parameters kept off their closed bounds
+    (:func:`clip_start`), the others exactly as given."""
+    return {k: (x if k not in free else tuple(clip_start(k, x)) if PARAMETERS[k].type == "color3"
+                else float(clip_start(k, x))) for k, x in values.items()}
+
+
+def free_and_structure(values: Mapping[str, Any], base: str, user_free: Sequence[str], user_fixed: Sequence[str],
+                       masking: str):
+    """(free parameters, {held parameter: why}, structure) of a candidate at ``values`` (:func:`free_for`).  The
+    structure is that of the values its solves start from.  A parameter the user frees at a value that switches
+    its lobe off (``base_metalness`` 1 on a metal base, 0 on a dielectric one; a layer's weight 0) starts off
+    that bound, so its lobe is built, and the parameters which that lobe makes relevant are freed with it.
+    Without this, a freed metalness stayed exactly at its start: the lobe that would let it move was left out of
+    the model, so its Jacobian column was 0."""
+    free, why = free_for(values, base, user_free, user_fixed)
+    if any(n in user_free for n in free):
+        free, why = free_for(started(values, free), base, user_free, user_fixed)
+    return free, why, structure_of(started(values, free)).with_masking(masking)
+
+
 def problem_at(values: Mapping[str, Any], free: Sequence[str], structure, arrays: Mapping[str, Any],
                dtype) -> ProblemSetup:
     """The problem of ``structure`` over ``arrays`` (``wo, wi, illuminance, exposure, observed, weight`` as device
     arrays) at ``values``, the ``free`` parameters kept off their bounds (the others stay exactly as given)."""
-    v = {k: (x if k not in free else tuple(clip_start(k, x)) if PARAMETERS[k].type == "color3"
-             else float(clip_start(k, x))) for k, x in values.items()}
+    v = started(values, free)
     on_device = as_dtype_values(v, dtype)
     part = Partition(tuple(free), {k: x for k, x in on_device.items() if k not in free})
     u0 = packed(part, {n: x for n, x in on_device.items() if n in free}, np.dtype(dtype).name)
@@ -277,11 +297,11 @@ def build_problem(samples, structure: str, *, start: Optional[Mapping[str, Any]]
     values0 = defaults()
     values0.update(start or {})
     v = layer_values(key, values0, estimates(samples), from_data=True, cfg=config)
-    free_names, _ = free_for(v, key.base, tuple(free), ())
+    free_names, _, s = free_and_structure(v, key.base, tuple(free), (), masking)
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
     obs = np.asarray(samples.observed, dtype=float)
     arrays = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
                   observed=obs, weight=weights(obs, weight_floor),
                   **floor_columns(floors(obs, weight_floor), residual))
     arrays = {k: device_array(np.asarray(a), jdt) for k, a in arrays.items()}
-    return problem_at(v, free_names, structure_of(v).with_masking(masking), arrays, jdt)
+    return problem_at(v, free_names, s, arrays, jdt)
