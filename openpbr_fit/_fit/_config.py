@@ -131,8 +131,9 @@ class RefineConfig:
     polish_steps: int = 100
     """float64 LM steps, at most, of a float32 fit whose JtJ leaves a direction unresolved."""
     polish_misfit: float = 0.03
-    """No float64 polish where the search's noise test finds the residual not to be noise and the relative RMSE
-    exceeds this: the misfit, not float32's resolution, bounds the values (measured.py: the polish lowered
+    """No float64 polish where the search's noise test finds the residual not to be noise and the RMSE of the
+    fit's weighted residual (relative, log or mixed) exceeds this: the misfit, not float32's resolution, bounds
+    the values (measured.py: the polish lowered
     gold-metallic-paint's cost by 1e-4 of itself in 2.8 s warm, 10 s cold); the covariance is still float64."""
     progress_steps: int = 15
     """A long solve runs in pieces of this many steps, with a progress line after each."""

@@ -15,12 +15,13 @@ from .._parameters import NUMERIC_PARAMETERS, PARAMETERS, defaults
 from .._reparam import Partition
 from ._config import StartsConfig
 from .._aot import device_array
-from ._problem import FLOOR_COLUMN, Problem, as_dtype_values, floor_columns, floors, packed, prediction, residual_of, weights
+from ._problem import (FLOOR_COLUMN, Problem, as_dtype_values, floor_columns, floors, packed, prediction, residual_of,
+                       weights)
 from ._structure import LAYERS, LAYER_WEIGHT, Key, parse
 
 __all__ = ["FIXED_BY_DEFAULT", "UNOBSERVABLE_PREFIXES", "Estimates", "Start", "FilmGrid", "FILM_GRID", "estimates",
-           "clip_start", "started", "layer_values", "free_for", "free_and_structure", "base_starts", "layer_starts", "faint_start", "structure_starts",
-           "film_starts", "ProblemSetup", "problem_at", "build_problem"]
+           "clip_start", "started", "layer_values", "free_for", "free_and_structure", "base_starts", "layer_starts",
+           "faint_start", "structure_starts", "film_starts", "ProblemSetup", "problem_at", "build_problem"]
 
 FIXED_BY_DEFAULT = {
     "base_weight": "degenerate with base_color (only their product is observable)",
