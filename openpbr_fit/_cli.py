@@ -164,7 +164,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace OUTPUT if it exists")
     p.set_defaults(func=_cmd_convert)
 
-    from ._fit import LAYERS, RESIDUALS, WEIGHT_FLOOR
+    from ._fit import LAYERS, MIXED_SHARE, RESIDUALS, WEIGHT_FLOOR
     from ._parameters import NUMERIC_PARAMETERS
     from ._solvers import SOLVERS
 
@@ -191,9 +191,10 @@ def build_parser() -> argparse.ArgumentParser:
                         f"weighs the dim values less (default {WEIGHT_FLOOR:g})")
     _masking_option(p)
     p.add_argument("--residual", default=RESIDUALS[0], choices=RESIDUALS,
-                   help="what the fit minimises: mixed (the mean of the relative and the log-compressed residual's "
-                        "squares), relative, or log-compressed residuals, all with the same floor; auto (the "
-                        "default): mixed for a table or MERL file, relative for a capture")
+                   help="what the fit minimises: mixed (a weighted mean of the relative and the log-compressed "
+                        f"residual's squares, {MIXED_SHARE:g} the relative one's weight), relative, or "
+                        "log-compressed residuals, all with the same floor; auto (the default): mixed for a table or "
+                        "MERL file, relative for a capture")
     p.add_argument("--no-multistart", action="store_true", help="a single start instead of a roughness search")
     p.add_argument("--no-cache", action="store_true",
                    help="do not use the compile cache (also: OPENPBR_FIT_NO_CACHE=1; it lives in "

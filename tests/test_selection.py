@@ -176,12 +176,13 @@ def test_log_and_mixed_residuals_agree_with_relative_ones_to_first_order():
         np.testing.assert_allclose(mixed(near), relative(near), rtol=2e-3, atol=1e-9)
     far = obs * 100.0  # overshooting a highlight a hundredfold costs ln(100), not 99
     assert np.all(log(far)[obs > 0.1] < 5.0)
-    # the mixed residual's square is the mean of the two squares, for misses and overshoots alike
+    # the mixed residual's square is the weighted mean of the two squares, for misses and overshoots alike
     for p in (far, obs * 0.01, obs * 3.0):
         lit = obs > 0.1
         e = (p - obs) / (obs + shift)
         l = np.log(p + shift) - np.log(obs + shift)
-        np.testing.assert_allclose(mixed(p)[lit] ** 2, 0.5 * (e ** 2 + l ** 2)[lit], rtol=1e-9)
+        m = fitting.MIXED_SHARE
+        np.testing.assert_allclose(mixed(p)[lit] ** 2, (m * e ** 2 + (1 - m) * l ** 2)[lit], rtol=1e-9)
     # finite, with a finite derivative, from zero to far beyond the data, in float32 under jax
     import jax
     import jax.numpy as jnp

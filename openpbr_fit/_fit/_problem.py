@@ -11,9 +11,10 @@ default); a larger one weighs the dim values less.  Or *log-compressed* with the
 :func:`residual_of`): ln(predicted + floor_c) - ln(observed + floor_c), which equals the relative residual to
 first order, and which costs as much for overshooting a highlight by a factor as for missing it by that factor
 (the relative residual costs at most 1 for missing it, and without bound for overshooting).  Or *mixed*
-(``residual="mixed"``, the default for tables): the square root of the mean of the two squares, so that the fit minimises
-the sum of both costs and is judged well in both metrics (``docs/fitting.md`` has the measurement that chose
-it: on measured tables the relative fit missed highlights, the log fit overshot the dim values).
+(``residual="mixed"``, the default for tables): the square root of a weighted mean of the two squares,
+:data:`MIXED_SHARE` of the relative one's, so that the fit minimises a blend of both costs and is judged well in
+both metrics (``docs/fitting.md`` has the measurements that chose it and its share: on measured tables the
+relative fit missed highlights, the log fit overshot the dim values).
 
 A :class:`Problem` is a pytree of one structure's samples and partition.  :class:`Chunks` cuts every sample
 into chunks of one shape (the search subset's), so that the kernels compiled for the search serve every
@@ -38,15 +39,20 @@ from .._parameters import PARAMETERS
 from .._reparam import Partition
 from .._solvers import _normal_equations, solve
 
-__all__ = ["RESIDUALS", "FLOOR_COLUMN", "floor_columns", "Problem", "Chunks", "Step", "floors", "weights", "residual_of", "as_dtype_values", "NO_PARTITION", "lm_run", "curvature",
-           "prediction", "packed", "unpacked", "dx_du", "summed_curvature", "summed_normal_equations",
-           "residual_weighted", "normal_equations"]
+__all__ = ["RESIDUALS", "MIXED_SHARE", "FLOOR_COLUMN", "floor_columns", "Problem", "Chunks", "Step", "floors",
+           "weights", "residual_of", "as_dtype_values", "NO_PARTITION", "lm_run", "curvature", "prediction",
+           "packed", "unpacked", "dx_du", "summed_curvature", "summed_normal_equations", "residual_weighted",
+           "normal_equations"]
 
 
 RESIDUALS = ("auto", "mixed", "relative", "log")
 """The residuals a fit can minimise (see the module); ``auto``: mixed for tables and MERL files, relative for
 captures (:func:`openpbr_fit._fit._data.resolved`)."""
 
+
+MIXED_SHARE = 0.5
+"""The relative residual's share of the mixed residual's square (the log residual has the rest).  Other shares
+trade one metric for the other on measured tables without a share that serves them all (``docs/fitting.md``)."""
 
 FLOOR_COLUMN = {"relative": None, "log": "shift", "mixed": "blend"}  # ("auto" is resolved first)
 """The problem's column that holds the floors of each residual (none for relative residuals)."""
@@ -73,9 +79,10 @@ def residual_of(pred, observed, weight, shift=None, blend=None):
     channels' floors ``shift``, log-compressed, ``ln(pred+ + shift) - ln(observed+ + shift)`` (x+ = max(x, 0)),
     times ``weight * (|observed| + shift)`` (1, or 0 for a sample that a chunk masks), which equals the relative
     residual to first order: the two agree on a good fit, and the log residual stays bounded over a highlight
-    the model overshoots.  With the floors ``blend`` instead: the mixed residual ``l sqrt((1 + (e/l)^2) / 2)``
-    of the log residual l and the relative one e = exp(l) - 1 (both of the floored values), whose square is the
-    mean of their squares; it too equals the relative residual to first order."""
+    the model overshoots.  With the floors ``blend`` instead: the mixed residual ``l sqrt(1 - m + m (e/l)^2)``
+    of the log residual l and the relative one e = exp(l) - 1 (both of the floored values), m =
+    :data:`MIXED_SHARE`, whose square is ``m e^2 + (1 - m) l^2``; it too equals the relative residual to first
+    order."""
     if shift is None and blend is None:
         return (pred - observed) * weight
     xp = jnp if isinstance(pred, jax.Array) else np
@@ -87,7 +94,7 @@ def residual_of(pred, observed, weight, shift=None, blend=None):
     small = xp.abs(log) < 1e-3
     safe = xp.where(small, 1.0, log)
     ratio = xp.where(small, 1.0 + 0.5 * log, xp.expm1(xp.minimum(safe, 30.0)) / safe)  # e / l, 1 at l = 0
-    return scale * log * xp.sqrt(0.5 * (1.0 + ratio * ratio))
+    return scale * log * xp.sqrt((1.0 - MIXED_SHARE) + MIXED_SHARE * ratio * ratio)
 
 
 def as_dtype_values(values: Mapping[str, Any], dtype) -> Dict[str, Any]:

@@ -13,6 +13,7 @@ from .._bsdf import MASKINGS, Structure
 from .._material import Material
 from ._config import FitConfig
 from ._noise import Whiteness
+from ._problem import MIXED_SHARE
 
 __all__ = ["Candidate", "FitResult", "metrics", "compile_time"]
 
@@ -140,7 +141,8 @@ class FitResult:
         s_c = f"s_c = {self.weight_floor:g} mean|obs_c| + 1e-6"
         return {"relative": f"relative: e = (pred - obs) / (|obs| + {s_c[6:]})",
                 "log": f"log: l = ln(pred+ + s_c) - ln(obs+ + s_c), {s_c}",
-                "mixed": f"mixed: l sqrt((1 + (e/l)^2) / 2), l = ln(pred+ + s_c) - ln(obs+ + s_c), "
+                "mixed": f"mixed: l sqrt({1 - MIXED_SHARE:g} + {MIXED_SHARE:g} (e/l)^2), "
+                         "l = ln(pred+ + s_c) - ln(obs+ + s_c), "
                          f"e = exp(l) - 1, {s_c}"}[self.residual]
 
     def fit_section(self) -> dict:
