@@ -6,10 +6,9 @@ Every table in ``../shared/measured`` (a folder per material holding ``samples.n
 PATHs given: such folders, folders of them, ``.npz`` / ``.csv`` tables or MERL ``.binary`` files (a file without a
 held-out table beside it is judged on a random fifth of its own rows, left out of the fit).  For each material:
 
-* ``openpbr_fit.fit`` with its defaults on the samples, in this process (later tables reuse the functions
-  earlier ones compiled), for the errors;
-* the user's time: ``openpbr-fit fit`` on the table's file in fresh processes, cold (an empty compile cache of
-  its own) and then warm (that cache filled);
+* ``openpbr-fit fit`` with its defaults on the training samples (the table's file, or a copy of the rows not
+  held out), in fresh processes: cold (an empty compile cache of its own) and then warm (that cache filled),
+  timed as the user waits; the material the cold run writes is the one judged;
 * the simple model: Lambert + isotropic GGX (diffuse RGB, specular RGB, roughness; 7 parameters, no Fresnel,
   separable Smith masking) fitted with ``scipy.optimize.least_squares`` (trust-region reflective, from three
   roughness starts) twice, on the fitter's relative residuals and on log-compressed ones;
@@ -30,7 +29,6 @@ import json
 import math
 import sys
 import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Tuple
@@ -51,7 +49,8 @@ class Table:
     name: str
     samples: object
     heldout: object
-    path: Path  # the file the command line fits (for a file split here: the whole file)
+    path: Path  # the file the material came from
+    split: bool = False  # its held-out rows were drawn here (the command line fits a copy of the others)
 
 
 # ------------------------------------------------------------------------------------------ the data
@@ -68,7 +67,7 @@ def tables(paths: List[str]) -> List[Table]:
             rng = np.random.default_rng(0)
             test = rng.random(len(samples)) < 0.2
             found.append(Table(root.stem, samples.select(np.flatnonzero(~test)), samples.select(np.flatnonzero(test)),
-                               root))
+                               root, split=True))
             continue
         for s in sorted(root.rglob("samples.npz")):
             held = s.with_name("heldout.npz")
@@ -139,55 +138,79 @@ def fit_simple(samples, residual: str) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------ one material
 
-def openpbr_prediction(result, samples) -> np.ndarray:
+@dataclass
+class Fitted:
+    """The material ``openpbr-fit fit`` wrote: its values, the structure they need, and its JSON document."""
+
+    parameters: Dict[str, object]
+    structure: object
+    doc: dict
+
+    @classmethod
+    def read(cls, path: Path) -> "Fitted":
+        from openpbr_fit._bsdf import structure_of
+
+        doc = json.loads(path.read_text())
+        values = {k: (np.asarray(v, float) if isinstance(v, list) else v) for k, v in doc["parameters"].items()}
+        return cls(values, structure_of(values), doc)
+
+
+def openpbr_prediction(fitted: Fitted, samples) -> np.ndarray:
     """The fitted material's values of ``samples`` (one light each, unit illuminance: tables)."""
     from openpbr_fit._report import model_values
 
-    return model_values(result.parameters, result.structure, np.asarray(samples.wo, float),
+    return model_values(fitted.parameters, fitted.structure, np.asarray(samples.wo, float),
                         np.asarray(samples.wi, float)[:, 0]) * np.asarray(samples.illuminance, float)[:, 0]
 
 
-def command_line_time(table: Table, options: Dict[str, object]) -> Tuple[float, float, str]:
-    """(cold, warm wall seconds, structure) of ``openpbr-fit fit`` on the table's file: two fresh processes
-    sharing a compile cache that starts empty (``OPENPBR_FIT_CACHE_DIR``)."""
+def command_line_fits(table: Table, options: Dict[str, object]) -> Tuple[float, float, Fitted, str]:
+    """(cold, warm wall seconds, the cold run's material, the warm run's structure) of ``openpbr-fit fit`` on the
+    table's training samples: two fresh processes sharing a compile cache that starts empty
+    (``OPENPBR_FIT_CACHE_DIR``).  A file split here is fitted from a copy of its training rows."""
     import os
     import subprocess
     import tempfile
 
+    import openpbr_fit as opf
+
     with tempfile.TemporaryDirectory(prefix="measured-") as tmp:
         env = dict(os.environ, OPENPBR_FIT_CACHE_DIR=str(Path(tmp) / "cache"))
-        out, walls = Path(tmp) / "fit.json", []
+        source = table.path
+        if table.split:
+            source = Path(tmp) / "training.npz"
+            s = table.samples
+            opf.write_table(source, np.asarray(s.wo, float), np.asarray(s.wi, float)[:, 0],
+                            np.asarray(s.observed, float), color_space=s.meta.color_space)
+        walls, fitted = [], []
         extra = [f"--{k}={v}" for k, v in options.items()]
-        for _ in range(2):
-            out.unlink(missing_ok=True)
+        for run in ("cold", "warm"):
+            out = Path(tmp) / f"{run}.json"
             t0 = time.perf_counter()
-            proc = subprocess.run([sys.executable, "-m", "openpbr_fit", "fit", str(table.path), "-o", str(out),
+            proc = subprocess.run([sys.executable, "-m", "openpbr_fit", "fit", str(source), "-o", str(out),
                                    "--quiet"] + extra, env=env, capture_output=True, text=True)
             walls.append(time.perf_counter() - t0)
             if proc.returncode not in (0, 3) or not out.exists():
                 raise RuntimeError(f"{table.path}: fit failed (exit {proc.returncode}): {proc.stderr[-2000:]}")
-        return walls[0], walls[1], json.loads(out.read_text())["fit"]["structure"]
+            fitted.append(Fitted.read(out))
+        return walls[0], walls[1], fitted[0], fitted[1].doc["fit"]["structure"]
 
 
-def measure(table: Table, options: Dict[str, object]) -> Dict[str, object]:
-    import openpbr_fit as opf
-
+def measure(table: Table, options: Dict[str, object]) -> Tuple[Dict[str, object], Fitted]:
     held = table.heldout
-    t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        result = opf.fit(table.samples, **options)
-    wall = time.perf_counter() - t0
+    cold, warm, fitted, warm_structure = command_line_fits(table, options)
+    fit = fitted.doc["fit"]
     obs = np.asarray(held.observed, float)
-    pred = openpbr_prediction(result, held)
+    pred = openpbr_prediction(fitted, held)
     row: Dict[str, object] = dict(
-        material=table.name, samples=len(table.samples), heldout=len(held), structure=result.candidate.label,
-        wall_s=round(wall, 2), compile_s=round(result.compile_time, 2),
-        train_rel=result.metrics["relative_rmse"], heldout_rel=relative_rmse(pred, obs),
-        heldout_log=log_rmse(pred, obs), warnings=len(result.warnings),
-        parameters=json.dumps({k: v for k, v in result.material.non_default().items()}, default=float),
-        candidates=json.dumps([[c.label, round(c.cost, 3), c.heldout_rmse and round(c.heldout_rmse, 5),
-                                c.implausible] for c in result.candidates]))
+        material=table.name, samples=len(table.samples), heldout=len(held), structure=fit["structure"],
+        cold_s=round(cold, 2), warm_s=round(warm, 2), warm_structure=warm_structure,
+        fit_s=round(fit["wall_time_s"], 2), compile_s=round(fit["compile_time_s"], 2),
+        train_rel=fit["metrics"]["relative_rmse"], heldout_rel=relative_rmse(pred, obs),
+        heldout_log=log_rmse(pred, obs), warnings=len(fit["warnings"]),
+        parameters=json.dumps({k: v for k, v in fitted.doc["parameters"].items()}, default=float),
+        candidates=json.dumps([[c["structure"], round(c["cost"], 3),
+                                c.get("heldout_rmse") and round(c["heldout_rmse"], 5), c.get("implausible")]
+                               for c in fit["candidates"]]))
     wo, wi = np.asarray(held.wo, float), np.asarray(held.wi, float)[:, 0]
     for residual in ("relative", "log"):
         t1 = time.perf_counter()
@@ -197,17 +220,16 @@ def measure(table: Table, options: Dict[str, object]) -> Dict[str, object]:
         row[f"simple_{residual}_log"] = log_rmse(p, obs)
         row[f"simple_{residual}_s"] = round(time.perf_counter() - t1, 2)
         row[f"simple_{residual}_x"] = json.dumps([round(float(c), 5) for c in x])
-    row["cold_s"], row["warm_s"], row["cli_structure"] = command_line_time(table, options)
     row["simple_rel"] = min(row["simple_relative_rel"], row["simple_log_rel"])
     row["simple_log"] = min(row["simple_relative_log"], row["simple_log_log"])
     row["beats_rel"] = row["heldout_rel"] <= row["simple_rel"]
     row["beats_log"] = row["heldout_log"] <= row["simple_log"]
-    return row, result
+    return row, fitted
 
 
 # ------------------------------------------------------------------------------------------ outputs
 
-COLUMNS = ("material", "samples", "heldout", "structure", "wall_s", "compile_s", "cold_s", "warm_s", "cli_structure",
+COLUMNS = ("material", "samples", "heldout", "structure", "cold_s", "warm_s", "warm_structure", "fit_s", "compile_s",
            "train_rel", "heldout_rel",
            "heldout_log", "simple_relative_rel", "simple_relative_log", "simple_log_rel", "simple_log_log",
            "simple_rel", "simple_log", "beats_rel", "beats_log", "warnings", "simple_relative_s", "simple_log_s",
@@ -231,15 +253,15 @@ def markdown(rows: List[dict], total: float) -> str:
     body = []
     for r in rows:
         mark = lambda ok: "" if ok else " ✗"  # noqa: E731
-        other = "" if r["cli_structure"] == r["structure"] else f" (there: {r['cli_structure']})"
+        other = "" if r["warm_structure"] == r["structure"] else f" (warm: {r['warm_structure']})"
         body.append(f"| {r['material']} | {r['structure']} | {r['cold_s']:.1f} s / {r['warm_s']:.1f} s{other} | "
                     f"{r['heldout_rel']:.3f} / {r['simple_rel']:.3f}{mark(r['beats_rel'])} | "
                     f"{r['heldout_log']:.3f} / {r['simple_log']:.3f}{mark(r['beats_log'])} | {r['warnings']} |")
     return (summary(rows) + f"\n\nWritten by `python experiments/measured.py` ({len(rows)} tables, {total:.0f} s in "
-            "all, 2 CPU cores). Each material is fitted with `openpbr_fit.fit`'s defaults on its `samples.npz` and "
-            "judged on `heldout.npz`, directions it did not see. The time is what a user waits for "
-            "`openpbr-fit fit samples.npz` in a fresh process: cold (an empty compile cache: tracing and compiling "
-            "every structure the search tries) and warm (the same fit again). The simple model is Lambert + isotropic GGX "
+            "all, 2 CPU cores). Each material is fitted by `openpbr-fit fit samples.npz` with its defaults, in a fresh "
+            "process, and the material it writes is judged on `heldout.npz`, directions it did not see. The time is "
+            "what the user waits for: cold (an empty compile cache: tracing and compiling every structure the search "
+            "tries) and warm (the same fit again, in another process). The simple model is Lambert + isotropic GGX "
             "(7 parameters) fitted with scipy on the fitter's relative residuals and on log-compressed ones; the "
             "better of the two in each metric is shown (✗: OpenPBR's error is the larger).\n\n" + head + "\n"
             + "\n".join(body))
@@ -307,12 +329,12 @@ def main(argv=None) -> int:
         return 2
     rows, drawn = [], []
     for table in found:
-        row, result = measure(table, {} if args.residual is None else {"residual": args.residual})
+        row, fitted = measure(table, {} if args.residual is None else {"residual": args.residual})
         rows.append(row)
-        drawn.append((table, result, np.asarray(json.loads(row["simple_relative_x"]))))
+        drawn.append((table, fitted, np.asarray(json.loads(row["simple_relative_x"]))))
         print(f"{row['material']:24s} {row['structure']:40s} held-out rel {row['heldout_rel']:.3f} "
               f"(simple {row['simple_rel']:.3f}), log {row['heldout_log']:.3f} (simple {row['simple_log']:.3f}), "
-              f"{row['wall_s']:.1f} s", flush=True)
+              f"{row['cold_s']:.1f} s cold, {row['warm_s']:.1f} s warm", flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "measured.csv", "w", newline="") as fh:
