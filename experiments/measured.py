@@ -195,6 +195,28 @@ def command_line_fits(table: Table, options: Dict[str, object]) -> Tuple[float, 
         return walls[0], walls[1], fitted[0], fitted[1].doc["fit"]["structure"]
 
 
+def layer_gains(structure: str, candidates: List[dict]) -> Dict[str, object]:
+    """For each layer of the chosen structure: how much higher the held-out cost of the search's fit of the
+    structure without it is than the chosen structure's (a share; None where the search has no plausible fit of
+    such a structure: it added that layer before another one, or refused one).  Labels are compared without
+    ``anisotropic``."""
+    def plain(label):
+        return "+".join(x for x in label.split("+") if x != "anisotropic")
+
+    held: Dict[str, float] = {}
+    for c in candidates:
+        if c.get("heldout_rmse") and not c.get("implausible"):
+            key = plain(c["structure"])
+            held[key] = min(held.get(key, math.inf), c["heldout_rmse"])
+    parts = plain(structure).split("+")
+    chosen = held.get("+".join(parts))
+    gains: Dict[str, object] = {}
+    for layer in parts[1:]:
+        parent = held.get("+".join(x for x in parts if x != layer))
+        gains[layer] = None if parent is None or chosen is None else round((parent / chosen) ** 2 - 1.0, 4)
+    return gains
+
+
 def measure(table: Table, options: Dict[str, object]) -> Tuple[Dict[str, object], Fitted]:
     held = table.heldout
     cold, warm, fitted, warm_structure = command_line_fits(table, options)
@@ -211,6 +233,7 @@ def measure(table: Table, options: Dict[str, object]) -> Tuple[Dict[str, object]
         candidates=json.dumps([[c["structure"], round(c["cost"], 3),
                                 c.get("heldout_rmse") and round(c["heldout_rmse"], 5), c.get("implausible")]
                                for c in fit["candidates"]]))
+    row["layer_gains"] = json.dumps(layer_gains(fit["structure"], fit["candidates"]))
     wo, wi = np.asarray(held.wo, float), np.asarray(held.wi, float)[:, 0]
     for residual in ("relative", "log"):
         t1 = time.perf_counter()
@@ -232,7 +255,7 @@ def measure(table: Table, options: Dict[str, object]) -> Tuple[Dict[str, object]
 COLUMNS = ("material", "samples", "heldout", "structure", "cold_s", "warm_s", "warm_structure", "fit_s", "compile_s",
            "train_rel", "heldout_rel",
            "heldout_log", "simple_relative_rel", "simple_relative_log", "simple_log_rel", "simple_log_log",
-           "simple_rel", "simple_log", "beats_rel", "beats_log", "warnings", "simple_relative_s", "simple_log_s",
+           "simple_rel", "simple_log", "beats_rel", "beats_log", "layer_gains", "warnings", "simple_relative_s", "simple_log_s",
            "simple_relative_x", "simple_log_x", "parameters", "candidates")
 
 
@@ -247,23 +270,34 @@ def summary(rows: List[dict]) -> str:
             f"| {med('simple_relative_s') + med('simple_log_s'):.1f} s (both scipy fits) |")
 
 
+def gains_text(row: dict) -> str:
+    gains = json.loads(row["layer_gains"])
+    return ", ".join(f"{layer} {'—' if g is None else f'+{100 * g:.0f} %'}" for layer, g in gains.items()) or "—"
+
+
 def markdown(rows: List[dict], total: float) -> str:
     head = ("| material | chosen structure | `openpbr-fit fit` cold / warm | held-out rel. RMSE: OpenPBR / simple | "
-            "held-out log RMSE: OpenPBR / simple | warnings |\n|---|---|---|---|---|---|")
+            "held-out log RMSE: OpenPBR / simple | held-out cost without each layer | warnings |\n"
+            "|---|---|---|---|---|---|---|")
     body = []
     for r in rows:
         mark = lambda ok: "" if ok else " ✗"  # noqa: E731
         other = "" if r["warm_structure"] == r["structure"] else f" (warm: {r['warm_structure']})"
         body.append(f"| {r['material']} | {r['structure']} | {r['cold_s']:.1f} s / {r['warm_s']:.1f} s{other} | "
                     f"{r['heldout_rel']:.3f} / {r['simple_rel']:.3f}{mark(r['beats_rel'])} | "
-                    f"{r['heldout_log']:.3f} / {r['simple_log']:.3f}{mark(r['beats_log'])} | {r['warnings']} |")
+                    f"{r['heldout_log']:.3f} / {r['simple_log']:.3f}{mark(r['beats_log'])} | {gains_text(r)} | "
+                    f"{r['warnings']} |")
     return (summary(rows) + f"\n\nWritten by `python experiments/measured.py` ({len(rows)} tables, {total:.0f} s in "
             "all, 2 CPU cores). Each material is fitted by `openpbr-fit fit samples.npz` with its defaults, in a fresh "
             "process, and the material it writes is judged on `heldout.npz`, directions it did not see. The time is "
             "what the user waits for: cold (an empty compile cache: tracing and compiling every structure the search "
             "tries) and warm (the same fit again, in another process). The simple model is Lambert + isotropic GGX "
             "(7 parameters) fitted with scipy on the fitter's relative residuals and on log-compressed ones; the "
-            "better of the two in each metric is shown (✗: OpenPBR's error is the larger).\n\n" + head + "\n"
+            "better of the two in each metric is shown (✗: OpenPBR's error is the larger). *Held-out cost without each "
+            "layer*: how much higher the held-out cost (the fit's own residual) of the search's fit of the structure "
+            "without that layer is than the chosen structure's, from the fit's candidates (a layer is kept only when "
+            "it lowers the held-out cost of the structure it extends by 2 %; —: the search has no plausible fit of such a "
+            "structure: it added that layer before another, or refused the structure's layers).\n\n" + head + "\n"
             + "\n".join(body))
 
 
