@@ -13,7 +13,8 @@ one loaded from the store).  Each process reports
 * the seconds spent tracing (Python to a jaxpr), lowering (to StableHLO) and compiling (XLA), and loading stored
   executables, summed over the threads that did them (``openpbr_fit._aot.phases`` / ``spans``: two threads
   building at once count twice, so these may add up to more than the wall time);
-* the rest: the fit's wall time not covered by any build or load.
+* the rest: the fit's wall time not covered by any build or load;
+* the cold run's builds by function (``openpbr_fit._aot.builds``): how many, and their stages' seconds.
 
 Writes DIR/fit_time.md (default experiments/results) and, without ``--no-docs`` or PATHs, the docs section
 ``fit-time-breakdown`` (docs/performance.md).
@@ -67,7 +68,12 @@ def child(path: str, cache: str) -> Dict[str, float]:
     wall = time.perf_counter() - t1
     stages = {k: sum(b - a for a, b, s in _aot.phases(t1) if s == k) for k in ("trace", "lower", "compile")}
     spans = _aot.spans(t1)
-    return dict(import_s=t_import, fit_s=wall, **{f"{k}_s": v for k, v in stages.items()},
+    built: Dict[str, List[float]] = {}
+    for _, _, name, seconds in _aot.builds(t1):
+        entry = built.setdefault(name, [0, 0.0])
+        entry[0] += 1
+        entry[1] += seconds
+    return dict(import_s=t_import, fit_s=wall, **{f"{k}_s": v for k, v in stages.items()}, builds=built,
                 load_s=sum(b - a for a, b, k in spans if k == "load"),
                 rest_s=wall - _union([(a, b) for a, b, _ in spans]),
                 samples=int(result.metrics["samples"]), structure=result.candidate.label)
@@ -101,7 +107,26 @@ def markdown(rows: List[Dict[str, object]], total: float) -> str:
             "*fit*: the fit's wall time. *trace*, *lower*, *compile* (XLA) and *load* (stored executables) are "
             "summed over the threads that did them (two building at once count twice); *rest*: the fit's wall "
             "time outside every build and load (the solves, the noise tests, the report).\n\n"
-            + head + "\n" + "\n".join(body))
+            + head + "\n" + "\n".join(body) + "\n\n" + builds_table(rows))
+
+
+def builds_table(rows: List[Dict[str, object]]) -> str:
+    """The cold runs' builds by function: how many, and their trace + lower + compile seconds."""
+    cold = [r for r in rows if r["run"] == "cold"]
+    named = ("lm_run", "prediction")
+    head = ("The cold runs' builds by function (how many; their trace + lower + compile seconds, summed over the "
+            "threads). `lm_run` is the Levenberg–Marquardt solve of one structure (one per structure the search "
+            "tries and per sample shape), `prediction` the model's values at given parameters:\n\n"
+            "| input | chosen | lm_run | prediction | the others |\n|---|---|---|---|---|")
+
+    def cell(items) -> str:
+        n, t = sum(c for c, _ in items), sum(x for _, x in items)
+        return f"{n} ({t:.1f} s)" if n else "—"
+
+    body = [f"| {r['input']} | {r['structure']} | "
+            + " | ".join(cell([r["builds"][k]] if k in r["builds"] else []) for k in named)
+            + f" | {cell([v for k, v in r['builds'].items() if k not in named])} |" for r in cold]
+    return head + "\n" + "\n".join(body)
 
 
 def main(argv=None) -> int:

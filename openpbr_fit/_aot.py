@@ -52,6 +52,8 @@ _SPANS: list = []
 """(start, end, 'build'|'load') of every build and load, perf_counter seconds (see :func:`spans`)."""
 _PHASES: list = []
 """(start, end, 'trace'|'lower'|'compile') of every build's three stages (see :func:`phases`)."""
+_BUILDS: list = []
+"""(start, end, function name, seconds of its stages) of every build (see :func:`builds`)."""
 FORMAT = 4
 """Bumped when the layout of an entry changes (4: see :mod:`openpbr_fit._cache`)."""
 COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
@@ -133,6 +135,12 @@ def phases(since: float = float("-inf")):
     """(start, end, stage) of the builds' stages since ``since``, stage 'trace' (Python to a jaxpr), 'lower' (to
     StableHLO) or 'compile' (XLA)."""
     return [x for x in list(_PHASES) if x[0] >= since]
+
+
+def builds(since: float = float("-inf")):
+    """(start, end, name, seconds) of the builds since ``since``: name that of the function built (e.g.
+    ``lm_run``, one per structure and shape), seconds those of its own trace, lower and compile stages."""
+    return [x for x in list(_BUILDS) if x[0] >= since]
 
 
 @functools.lru_cache(maxsize=1)
@@ -322,6 +330,7 @@ class CachedJit:
         flat.__name__ = f"openpbr_fit_{self._fn.__name__}_{secrets.token_hex(6)}"
         _threads.before_build()
         t0 = time.perf_counter()
+        stages: list = []  # this build's own stages (another thread's may fall inside its span)
         try:
             with _threads.building():
                 with _threads.turn(self._light):
@@ -331,15 +340,19 @@ class CachedJit:
                     t_lower = time.perf_counter()
                     _threads.check_cancelled()
                     lowered = traced.lower()
-                    _PHASES.extend([(t_trace, t_lower, "trace"), (t_lower, time.perf_counter(), "lower")])
+                    stages += [(t_trace, t_lower, "trace"), (t_lower, time.perf_counter(), "lower")]
+                    _PHASES.extend(stages)
                 _threads.check_cancelled()
                 t_compile = time.perf_counter()
                 with _not_into_persistent_cache():
                     compiled = _with_options(lambda: lowered.compile(compiler_options=compiler_options()),
                                              lowered.compile)
-                _PHASES.append((t_compile, time.perf_counter(), "compile"))
+                stages.append((t_compile, time.perf_counter(), "compile"))
+                _PHASES.append(stages[-1])
         finally:
-            _SPANS.append((t0, time.perf_counter(), "build"))
+            t1 = time.perf_counter()
+            _SPANS.append((t0, t1, "build"))
+            _BUILDS.append((t0, t1, self._fn.__name__, sum(b - a for a, b, _ in stages)))
         return _Entry(compiled, box[0])
 
     def _load(self, path: Path, n_in: int, key: str, key_secret: bytes) -> Optional[_Entry]:
@@ -556,4 +569,4 @@ def cached_jit(fn: Optional[Callable] = None, *, light: bool = False):
 
 
 __all__ = ["cached_jit", "CachedJit", "compiler_options", "COMPILER_OPTIONS", "jit", "device_array", "enable", "disable",
-           "folder", "fingerprint", "spans"]
+           "folder", "fingerprint", "spans", "phases", "builds"]

@@ -145,6 +145,12 @@ def test_prepared_solves_are_the_ones_the_solves_run(problem_parts, tmp_path):
         fitting.prepare_solve(whole, u0, options)
         _solvers.prepare_summed(u0, rtol=1e-5, box=box, diag_floor=diag_floor)
         assert [k for _, _, k in _aot.spans(t0)] == ["build"] * 3
+        built = _aot.builds(t0)
+        assert [(a, b) for a, b, _, _ in built] == [(a, b) for a, b, _ in _aot.spans(t0)]
+        assert "lm_run" in {name for _, _, name, _ in built}
+        # each build's seconds are those of its own three stages (no other thread built meanwhile)
+        for a, b, _, seconds in built:
+            assert seconds == pytest.approx(sum(y - x for x, y, _ in _aot.phases(t0) if a <= x <= y <= b))
         # each build's span holds its three stages, one after the other
         stages = _aot.phases(t0)
         for start, end, _ in _aot.spans(t0):
