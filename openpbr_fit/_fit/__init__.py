@@ -33,8 +33,8 @@ from ._data import (WEIGHT_FLOOR, FitData, FitOptions, Log, Split, check_options
 from ._noise import (MISFIT, Whiteness, chroma, direction_pairs, grazing_excess, joined_pairs, layer_order,
                      misfit_warning, neighbour_pairs, rounding, search_subset, whiteness)
 from ._plausible import base_problem, layer_problem, warnings_for
-from ._problem import (MIXED_SHARE, RESIDUALS, Chunks, Problem, Step, as_dtype_values, curvature, dx_du, floors, lm_run,
-                       normal_equations, prediction, residual_of, residual_weighted, summed_curvature,
+from ._problem import (MIXED_SHARE, RESIDUALS, Chunks, Problem, Step, as_dtype_values, curvature, dx_du, floors,
+                       lm_run, normal_equations, prediction, residual_of, residual_weighted, summed_curvature,
                        summed_normal_equations, weights)
 from ._refine import Precise, ResultKernels, polish_if_unresolved, refine
 from ._release import on_norm_top, release
@@ -50,7 +50,8 @@ from ._uncertainty import covariance
 __all__ = [
     # the fit, its result and its settings
     "fit", "FitResult", "Candidate", "FitConfig", "SearchConfig", "StartsConfig", "NoiseConfig", "RefineConfig",
-    "UncertaintyConfig", "WEIGHT_FLOOR", "RESIDUALS", "MIXED_SHARE", "MISFIT", "LAYERS", "LAYER_WEIGHT", "FIXED_BY_DEFAULT",
+    "UncertaintyConfig", "WEIGHT_FLOOR", "RESIDUALS", "MIXED_SHARE", "MISFIT", "LAYERS", "LAYER_WEIGHT",
+    "FIXED_BY_DEFAULT",
     # the data and the problem
     "split", "Split", "build_problem", "ProblemSetup", "Start", "FilmGrid", "layer_starts", "Problem", "Chunks",
     "normal_equations", "weights", "floors", "residual_of", "as_dtype_values",
@@ -104,9 +105,8 @@ def fit(
       the material is for.
     * ``residual``: what the fit minimises: ``"mixed"`` (its square is a weighted mean of the relative and the
       log-compressed residual's squares, ``MIXED_SHARE`` the relative one's weight), ``"relative"`` or
-      ``"log"``-compressed residuals, all with the same
-      floor; ``"auto"`` (default): mixed for tables and MERL files, relative for captures (see
-      ``docs/fitting.md``, where measured tables chose it).
+      ``"log"``-compressed residuals, all with the same floor; ``"auto"`` (default): mixed for tables and MERL
+      files, relative for captures (see ``docs/fitting.md``, where measured tables chose it).
     * ``progress``: called with a line of text as the fit goes; ``config``: the fit's thresholds and budgets
       (:class:`FitConfig`; None: the defaults).
     """

@@ -133,8 +133,8 @@ class RefineConfig:
     polish_misfit: float = 0.03
     """No float64 polish where the search's noise test finds the residual not to be noise and the RMSE of the
     fit's weighted residual (relative, log or mixed) exceeds this: the misfit, not float32's resolution, bounds
-    the values (measured.py: the polish lowered
-    gold-metallic-paint's cost by 1e-4 of itself in 2.8 s warm, 10 s cold); the covariance is still float64."""
+    the values (measured.py: the polish lowered gold-metallic-paint's cost by 1e-4 of itself in 2.8 s warm, 10 s
+    cold); the covariance is still float64."""
     progress_steps: int = 15
     """A long solve runs in pieces of this many steps, with a progress line after each."""
     release: Tuple[str, ...] = ("specular_ior",)
