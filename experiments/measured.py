@@ -155,8 +155,10 @@ class Fitted:
         return cls(values, structure_of(values), doc)
 
 
-def openpbr_prediction(fitted: Fitted, samples) -> np.ndarray:
-    """The fitted material's values of ``samples`` (one light each, unit illuminance: tables)."""
+def openpbr_prediction(fitted, samples) -> np.ndarray:
+    """The fitted material's values of ``samples`` (one light each, unit illuminance: tables); ``fitted``: a
+    :class:`Fitted` or an ``openpbr_fit.fit`` result (containment.py), anything with ``parameters`` and
+    ``structure``."""
     from openpbr_fit._report import model_values
 
     return model_values(fitted.parameters, fitted.structure, np.asarray(samples.wo, float),
