@@ -77,7 +77,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="only the plastic capture, cold")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     args = ap.parse_args(argv)
-    names = sorted(p.name for p in Path(args.data).iterdir() if (p / "capture.json").exists())
+    # the captures of one material (a ground_truth.json; the spatially varying ones have a ground_truth/ folder)
+    names = sorted(p.name for p in Path(args.data).iterdir() if (p / "ground_truth.json").exists())
     if args.quick:
         names = ["plastic"]
     elif args.only:

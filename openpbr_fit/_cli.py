@@ -207,8 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("render", help="render a material into a capture folder (synthetic data)",
                        description="Render MATERIAL with the same camera, geometry and lights as an existing capture "
                                    "(--like) or a scene description (--scene: a capture.json whose images have no "
-                                   "files yet), and write a complete capture folder with ground_truth.json.")
-    p.add_argument("material", help="material file (.json or .mtlx)")
+                                   "files yet), and write a complete capture folder with its ground truth "
+                                   "(ground_truth.json; for a material with maps, the maps folder ground_truth/).")
+    p.add_argument("material", help="material file (.json or .mtlx), or a material with maps (its folder or that "
+                                    "folder's version 2 material.json; the maps have the capture's height x width)")
     p.add_argument("--like", metavar="FOLDER", help="capture folder whose set-up to copy")
     p.add_argument("--scene", metavar="SCENE.json", help="capture description to render")
     p.add_argument("-o", "--output", required=True, help="capture folder to write (not replaced unless --force)")
