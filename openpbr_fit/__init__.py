@@ -15,6 +15,8 @@ Public API (everything else lives in private ``_`` modules):
   — its stages, for experiments; :func:`compiler_options` — the XLA options it compiles with (pass them to
   ``jax.jit(..., compiler_options=...)`` to compile the BSDF as the fitter does).
 * :func:`predicted` — the measurement model (samples and a BSDF -> predicted values).
+* :func:`fit_maps`, :class:`MapsResult`, :class:`MapsConfig` — spatially varying fits (texture maps from a
+  capture); :class:`MaterialMaps`, :func:`load_material` — a material with maps, and reading either kind.
 """
 
 from ._aot import compiler_options
@@ -38,11 +40,13 @@ from ._outputs import OutputError
 from . import fitting
 from ._fit import FitConfig, FitResult, fit
 from ._model import predicted
+from ._maps import MaterialMaps, load_material
 from ._material import Material, MaterialWarning, validate_mtlx_string
 from ._parameters import MATERIAL_PARAMETERS, NUMERIC_PARAMETERS, PARAMETERS, ParameterSpec, defaults
 from ._render import render_capture, write_capture
 from ._reparam import Partition, to_constrained, to_unconstrained
 from ._solvers import SOLVERS, NormalLevenbergMarquardt
+from ._spatial import MapsConfig, MapsResult, fit_maps
 
 __version__ = "0.1.0"
 
@@ -57,4 +61,5 @@ __all__ = [
     "render_capture", "write_capture",
     "fit", "FitResult", "FitConfig", "fitting", "compiler_options", "SOLVERS", "NormalLevenbergMarquardt", "enable_compilation_cache",
     "CacheWarning", "OutputError",
+    "fit_maps", "MapsResult", "MapsConfig", "MaterialMaps", "load_material",
 ]

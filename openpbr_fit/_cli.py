@@ -69,6 +69,10 @@ def _cmd_fit(args) -> int:
     from ._fit import FitConfig, fit
     from ._report import is_report_folder, write_report
 
+    if args.maps:
+        return _cmd_fit_maps(args)
+    if not args.output:
+        raise ValueError("give -o MATERIAL.json (a material for the whole sample) or --maps OUTDIR (texture maps)")
     if Path(args.output).suffix.lower() != ".json":
         raise ValueError(f"-o {args.output}: the fitted material is written as .json (use --mtlx for MaterialX)")
     if args.mtlx and Path(args.mtlx).suffix.lower() != ".mtlx":
@@ -114,6 +118,59 @@ def _cmd_fit(args) -> int:
     if not result.converged:
         print("openpbr-fit: the fit did not converge (outputs are complete; see fit.warnings)", file=sys.stderr)
         return 3
+    return 0
+
+
+MAPS_ONLY = ("solver", "init", "free", "max_steps", "max_samples", "residual", "report", "mtlx", "output")
+"""``fit`` options that a fit with ``--maps`` does not take (its outputs are the maps folder's)."""
+
+
+def _cmd_fit_maps(args) -> int:
+    """``fit FOLDER --maps OUTDIR``: a spatially varying fit, written as a maps folder."""
+    from ._capture import input_files
+    from ._maps import MAPS_FOLDER, fill_folder, is_maps_folder
+    from ._progress import Bar
+    from ._spatial import fit_maps
+
+    given = [name for name in MAPS_ONLY if getattr(args, name) not in (None, False, [], ())
+             and getattr(args, name) != args.fit_parser.get_default(name)]
+    if given:
+        flags = ", ".join("--" + n.replace("_", "-") if n != "output" else "-o" for n in given)
+        raise ValueError(f"{flags}: not used with --maps (the maps folder holds material.json and material.mtlx)")
+    inputs = input_files(args.folder)
+    with Outputs(force=args.force, inputs=inputs) as out:
+        staged = out.folder(args.maps, "--maps", is_maps_folder, MAPS_FOLDER)
+        if not (args.no_cache or cache_disabled_by_environment()):
+            enable_compilation_cache()
+        bar = Bar() if not args.quiet else None
+        t0 = time.perf_counter()
+
+        def log(line):
+            _check_interrupted()
+            if bar is not None:
+                bar.close()
+                print(f"[{time.perf_counter() - t0:7.1f} s] {line}", file=sys.stderr, flush=True)
+
+        def progress(stage, done, total):
+            _check_interrupted()
+            if bar is not None:
+                bar.update(stage, done, total)
+
+        normals = None if args.fit_normals is None else args.fit_normals
+        result = fit_maps(args.folder, structure=args.structure, normals=normals, freeze=_parse_freeze(args.freeze),
+                          dtype=args.dtype, weight_floor=args.weight_floor, masking=args.masking, progress=progress,
+                          log=log)
+        if bar is not None:
+            bar.close()
+        fill_folder(result.material, staged)
+        _check_interrupted()
+        out.commit()
+    if not args.quiet:
+        print(f"{result.structure}: maps of {', '.join(result.material.maps)}; relative RMSE "
+              f"{result.metrics['relative_rmse']:.3g} in {result.wall_time:.1f} s", file=sys.stderr)
+        for w in result.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        print(f"wrote {args.maps}", file=sys.stderr)
     return 0
 
 
@@ -171,7 +228,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("fit", help="fit a material to a capture folder (or a MERL .binary / .npz / .csv table)",
                        description="Fit an OpenPBR material to measured data and write it as material JSON.")
     p.add_argument("folder", help="capture folder with capture.json, a MERL .binary file, or a .npz/.csv table")
-    p.add_argument("-o", "--output", required=True, help="fitted material JSON (with a 'fit' section)")
+    p.add_argument("-o", "--output", help="fitted material JSON (with a 'fit' section)")
+    p.add_argument("--maps", metavar="OUTDIR",
+                   help="fit texture maps instead (a capture's texels are its pixels): write OUTDIR with "
+                        "material.json (version 2), material.mtlx, maps/*.exr, previews/*.png")
+    p.add_argument("--fit-normals", dest="fit_normals", action="store_true", default=None,
+                   help="with --maps: fit the shading normal per texel (the default, except for a capture whose "
+                        "geometry is per-pixel maps: their normals are kept unless this is given)")
+    p.add_argument("--keep-normals", dest="fit_normals", action="store_false",
+                   help="with --maps: keep the capture geometry's normals")
     p.add_argument("--mtlx", help="also write the material as MaterialX")
     p.add_argument("--report", metavar="DIR", help="write measured/fitted/error PNGs per image (a table or MERL file: measured and fitted slices "
                         "in theta_h, and spheres under three lights) and cost against time")
@@ -202,7 +267,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--force", action="store_true",
                    help="replace existing outputs (a file, or a report folder; never an input)")
-    p.set_defaults(func=_cmd_fit)
+    p.set_defaults(func=_cmd_fit, fit_parser=p)
 
     p = sub.add_parser("render", help="render a material into a capture folder (synthetic data)",
                        description="Render MATERIAL with the same camera, geometry and lights as an existing capture "

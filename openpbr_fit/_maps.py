@@ -43,7 +43,8 @@ class MaterialMaps:
       unit tangent-space normals; every map has the same H x W.
     * ``coverage``: (H, W) bool, the texels the data determined (None: all of them); the others hold values
       filled in by the fit's stated rule.
-    * ``std_errors``: parameter name -> a map of the standard error of each texel's value (same shapes).
+    * ``std_errors``: parameter name -> a map of the standard error of each texel's value (same shapes; for
+      :data:`NORMAL_MAP` (H, W), the normal's standard error as an angle in degrees).
     * ``fit``: the fit's diagnostics (as :attr:`Material.fit`).
     """
 
@@ -351,12 +352,18 @@ def _checked_normals(n: np.ndarray) -> np.ndarray:
     return _unit(n)
 
 
+def std_error_shape(shape: Tuple[int, ...], name: str) -> Tuple[int, ...]:
+    """The shape of a standard-error map: its map's, but (H, W) for the normal map (an angle in degrees)."""
+    return tuple(shape[:2]) if name == NORMAL_MAP else tuple(shape)
+
+
 def _checked_stderr(mm: MaterialMaps, name: str) -> np.ndarray:
     a = mm.std_errors[name]
     if name not in mm.maps:
         raise ValueError(f"std_errors {name!r}: not one of the maps ({', '.join(mm.maps)}); not written")
-    if a.shape != mm.maps[name].shape:
-        raise ValueError(f"std_errors {name!r}: shape {a.shape}, its map's {mm.maps[name].shape}; not written")
+    if a.shape != std_error_shape(mm.maps[name].shape, name):
+        raise ValueError(f"std_errors {name!r}: shape {a.shape}, expected {std_error_shape(mm.maps[name].shape, name)}"
+                         f"; not written")
     problem = _stderr_problem(a)
     if problem:
         raise ValueError(f"std_errors {name!r}: {problem}; not written")
@@ -413,20 +420,28 @@ def _write_image(path: Path, pixels: np.ndarray, attributes: Mapping[str, Any]) 
         raise OSError(f"{path}: cannot write image ({out.geterror() or oiio.geterror()})")
 
 
+MAPS_FOLDER = "a material folder (one holding material.json) or an empty one"
+"""What ``overwrite`` (``--force``) may replace (:func:`is_maps_folder`)."""
+
+
 def _save(mm: MaterialMaps, outdir: Path, overwrite: bool) -> Path:
     """See :meth:`MaterialMaps.save`."""
+    with Outputs(force=overwrite, force_hint="overwrite=True (CLI: --force)") as outputs:
+        fill_folder(mm, outputs.folder(outdir, "--maps", is_maps_folder, MAPS_FOLDER))
+        outputs.commit()
+    return outdir
+
+
+def fill_folder(mm: MaterialMaps, staged: Path) -> None:
+    """Write the maps folder's files into ``staged`` (a folder staged by :class:`~openpbr_fit._outputs.Outputs`;
+    every map is checked before the first file is written)."""
     images = _image_files(mm)
     json_text = json.dumps(_to_json(mm), indent=2) + "\n"
     mtlx_text = _to_mtlx_string(mm)
-    with Outputs(force=overwrite, force_hint="overwrite=True (CLI: --force)") as outputs:
-        staged = outputs.folder(outdir, "--maps", is_maps_folder,
-                                "a material folder (one holding material.json) or an empty one")
-        for rel, (pixels, attributes) in images.items():
-            _write_image(staged / rel, pixels, attributes)
-        fill_text(staged / JSON_FILE, json_text)
-        fill_text(staged / MTLX_FILE, mtlx_text)
-        outputs.commit()
-    return outdir
+    for rel, (pixels, attributes) in images.items():
+        _write_image(staged / rel, pixels, attributes)
+    fill_text(staged / JSON_FILE, json_text)
+    fill_text(staged / MTLX_FILE, mtlx_text)
 
 
 # ---------------------------------------------------------------------------------------- reading
@@ -653,7 +668,7 @@ def _read_std_errors(folder: Path, entry: Any, maps: Mapping[str, np.ndarray], p
         if name not in maps:
             raise _error(path, key, f"{name!r} is not one of the maps; allowed: {', '.join(maps)}")
         file = _resolve(folder, rel, path, key)
-        shape = maps[name].shape
+        shape = std_error_shape(maps[name].shape, name)
         data, _ = _read_pixels(file, key, shape[:2], 1 if len(shape) == 2 else shape[2])
         a = data[..., 0] if len(shape) == 2 else data
         problem = _stderr_problem(a)

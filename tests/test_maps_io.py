@@ -42,7 +42,8 @@ def _maps(seed=0, **extra):
     means = {k: (tuple(v[coverage].mean(0)) if v.ndim == 3 else float(v[coverage].mean()))
              for k, v in maps.items() if k != NORMAL_MAP}
     material = Material({**means, "coat_weight": 0.25}, name="tile")
-    std = {"base_color": rng.uniform(0, 0.01, (H, W, 3)), "specular_roughness": rng.uniform(0, 0.02, (H, W))}
+    std = {"base_color": rng.uniform(0, 0.01, (H, W, 3)), "specular_roughness": rng.uniform(0, 0.02, (H, W)),
+           NORMAL_MAP: rng.uniform(0, 2.0, (H, W))}  # (the normal's: an angle in degrees)
     args = dict(coverage=coverage, std_errors=std, fit={"solver": "lm", "converged": True})
     args.update(extra)
     return MaterialMaps(material, maps, **args)
@@ -76,7 +77,7 @@ def test_round_trip_keeps_every_map_to_float32_precision(saved):
     np.testing.assert_allclose(back.maps[NORMAL_MAP], mm.maps[NORMAL_MAP], atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(back.maps[NORMAL_MAP], axis=-1), 1.0, atol=1e-12)
     np.testing.assert_array_equal(back.coverage, mm.coverage)
-    assert set(back.std_errors) == {"base_color", "specular_roughness"}
+    assert set(back.std_errors) == {"base_color", "specular_roughness", NORMAL_MAP}
     for name, err in mm.std_errors.items():
         np.testing.assert_array_equal(back.std_errors[name], err.astype(np.float32))
     assert back.material == mm.material and back.fit == mm.fit
@@ -94,7 +95,8 @@ def test_the_json_is_version_2_with_every_parameter_and_the_map_keys(saved):
     assert doc["normal_map"] == {"map": "maps/geometry_normal.exr", "encoding": "tangent_space_0_1"}
     assert doc["coverage"] == "maps/coverage.png"
     assert doc["std_errors"] == {"base_color": "maps/base_color_stderr.exr",
-                                 "specular_roughness": "maps/specular_roughness_stderr.exr"}
+                                 "specular_roughness": "maps/specular_roughness_stderr.exr",
+                                 NORMAL_MAP: "maps/geometry_normal_stderr.exr"}
     assert doc["fit"] == mm.fit and doc == mm.to_json()
 
 

@@ -1,0 +1,175 @@
+"""The spatially varying least-squares problem and its compiled kernels, one tile of texels at a time.
+
+The residual of texel t is r_t(p_t, q) (its K samples' relative residuals, (K * 3,)): p_t its own unknowns, q
+the shared ones.  Its Jacobian is [A_t | B_t] (with respect to p_t and q), so the normal equations of the whole
+problem are block-diagonal in the texels (A_tᵀA_t), bordered by the shared parameters (A_tᵀB_t, Σ B_tᵀB_t).
+The kernels here work on a tile of texels of one shape:
+
+* :func:`texel_steps`: a number of Levenberg-Marquardt steps on every texel's p_t at fixed q, each texel with its
+  own damping and its own convergence (a converged texel stops moving; the host compacts the texels still
+  moving into full tiles between calls, :mod:`._solver`);
+* :func:`bordered_terms`: each texel's share of the Schur complement of the texel blocks,
+  S = Σ (B_tᵀB_t - B_tᵀA_t (A_tᵀA_t)⁻¹ A_tᵀB_t) and b = Σ (B_tᵀr_t - B_tᵀA_t (A_tᵀA_t)⁻¹ A_tᵀr_t), and the
+  texels' sensitivities dp_t/dq = -(A_tᵀA_t)⁻¹ A_tᵀB_t;
+* :func:`texel_costs`: ½‖r_t‖² of every texel (the steps' executable, with no step).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .._aot import cached_jit
+from .._bsdf import Structure
+from .._texels import texel_prediction
+from ._params import TexelPartition
+
+__all__ = ["TexelProblem", "TexelSteps", "Bordered", "texel_steps", "bordered_terms", "texel_costs", "JITTER"]
+
+JITTER = 1e-9
+"""Added to the diagonal of every texel block (relative to its trace) so that an undetermined direction (a
+normal's slope where no light reaches) gives a finite, damped solve."""
+
+
+class TexelProblem(eqx.Module):
+    """The residuals of a tile of texels (a pytree; the structure and the partition's split are static)."""
+
+    partition: TexelPartition
+    structure: Structure = eqx.field(static=True)
+    wo: jax.Array
+    wi: jax.Array
+    illuminance: jax.Array
+    exposure: jax.Array
+    observed: jax.Array
+    weight: jax.Array
+    p_lo: jax.Array
+    p_hi: jax.Array
+
+    def residual(self, p, q, t):
+        """Texel ``t``'s residuals (K * 3,) at its p (P,) and the shared q (Q,) (``t``: its row in the tile)."""
+        values, normal = self.partition.texel_values(p, q)
+        pred = texel_prediction(values, self.structure, self.wo[t], self.wi[t], self.illuminance[t],
+                                self.exposure[t], normal)
+        return jnp.ravel((pred - self.observed[t]) * self.weight[t])
+
+
+class TexelSteps(NamedTuple):
+    p: jax.Array
+    damping: jax.Array
+    cost: jax.Array
+    converged: jax.Array
+
+
+def _solve_damped(h, g, damping):
+    """δ = -(H + λ (diag H + ε tr H / P)) ⁻¹ g for a batch of blocks (B, P, P)."""
+    d = jnp.diagonal(h, axis1=-2, axis2=-1)
+    scale = jnp.sum(d, axis=-1, keepdims=True) / d.shape[-1]
+    a = h + jnp.eye(d.shape[-1], dtype=h.dtype) * (damping[:, None] * (d + 1e-6 * scale) + JITTER * scale
+                                                   + jnp.finfo(h.dtype).tiny)[:, :, None]
+    return -jnp.linalg.solve(a, g[..., None])[..., 0]
+
+
+@cached_jit
+def texel_steps(problem: TexelProblem, p, q, damping, converged, steps, rtol: float) -> TexelSteps:
+    """``steps`` (traced: 0 gives the costs at p from the same executable) Levenberg-Marquardt steps on every
+    texel's p at fixed q (see the module).  A texel converges when an accepted step lowers its cost by less than
+    ``rtol`` of it, or the Gauss-Newton model promises less (or its cost is 0); it then keeps its p."""
+    rows = jnp.arange(p.shape[0])
+
+    def res(pt, t):
+        return problem.residual(pt, q, t)
+
+    def lin(pt, t):
+        r = res(pt, t)
+        j = jax.jacfwd(res)(pt, t)
+        return r, j
+
+    def step(_, state):
+        p, lam, conv = state
+        r, j = jax.vmap(lin)(p, rows)
+        cost = 0.5 * jnp.sum(r * r, axis=-1)
+        h = jnp.einsum("bki,bkj->bij", j, j)
+        g = jnp.einsum("bki,bk->bi", j, r)
+        trial = jnp.clip(p + _solve_damped(h, g, lam), problem.p_lo, problem.p_hi)
+        delta = trial - p
+        predicted = -(jnp.sum(g * delta, -1) + 0.5 * jnp.einsum("bi,bij,bj->b", delta, h, delta))
+        r_new = jax.vmap(res)(trial, rows)
+        new = 0.5 * jnp.sum(r_new * r_new, axis=-1)
+        ok = jnp.isfinite(new) & (new < cost) & ~conv
+        # converged: an accepted step that gained less than rtol of the cost, or a Gauss-Newton model that
+        # promises less than that (where float32 cannot tell the costs apart, every step would be rejected)
+        small = ((cost - new) <= rtol * cost) | (predicted <= rtol * cost)
+        conv = conv | (cost <= 0.0) | (ok & small) | (small & (lam <= 1e-2))
+        p = jnp.where(ok[:, None], trial, p)
+        lam = jnp.where(ok, jnp.maximum(lam / 3.0, 1e-7), jnp.minimum(lam * 4.0, 1e10))
+        conv = conv | (lam >= 1e10)
+        return p, lam, conv
+
+    p, damping, converged = jax.lax.fori_loop(0, steps, step, (p, damping, converged))
+    r = jax.vmap(res)(p, rows)
+    return TexelSteps(p, damping, 0.5 * jnp.sum(r * r, axis=-1), converged)
+
+
+class Bordered(NamedTuple):
+    cost: jax.Array
+    """½‖r_t‖² (B,)."""
+    schur: jax.Array
+    """This tile's share of S (Q, Q)."""
+    gradient: jax.Array
+    """This tile's share of b (Q,)."""
+    sensitivity: jax.Array
+    """dp_t/dq (B, P, Q)."""
+    block_inverse: jax.Array
+    """(A_tᵀA_t)⁻¹ (B, P, P) (with the jitter)."""
+    shared_gradient: jax.Array
+    """B_tᵀr_t (B, Q): each texel's gradient of its cost in q (the score of a shared parameter made a map)."""
+    shared_curvature: jax.Array
+    """diag(B_tᵀB_t - B_tᵀA_t (A_tᵀA_t)⁻¹ A_tᵀB_t) (B, Q): each texel's curvature in q given its own p_t."""
+    block: jax.Array
+    """A_tᵀA_t (B, P, P) (with the jitter)."""
+    border: jax.Array
+    """A_tᵀB_t (B, P, Q)."""
+    texel_gradient: jax.Array
+    """A_tᵀr_t (B, P)."""
+    shared_block: jax.Array
+    """This tile's share of Σ B_tᵀB_t (Q, Q)."""
+
+
+@cached_jit
+def bordered_terms(problem: TexelProblem, p, q) -> Bordered:
+    """Each texel's terms of the bordered normal equations at (p, q) (see the module)."""
+    rows = jnp.arange(p.shape[0])
+    n_p = p.shape[1]
+
+    def res(x, t):
+        return problem.residual(x[:n_p], x[n_p:], t)
+
+    def lin(pt, t):
+        x = jnp.concatenate([pt, q])
+        return res(x, t), jax.jacfwd(res)(x, t)
+
+    r, j = jax.vmap(lin)(p, rows)
+    a, b = j[..., :n_p], j[..., n_p:]
+    h = jnp.einsum("bki,bkj->bij", a, a)
+    d = jnp.diagonal(h, axis1=-2, axis2=-1)
+    scale = jnp.sum(d, axis=-1, keepdims=True) / max(n_p, 1)
+    h = h + jnp.eye(n_p, dtype=h.dtype) * (JITTER * scale + jnp.finfo(h.dtype).tiny)[:, :, None]
+    hinv = jnp.linalg.inv(h)
+    c = jnp.einsum("bki,bkj->bij", a, b)  # A_tᵀB_t (B, P, Q)
+    sens = -jnp.einsum("bij,bjq->biq", hinv, c)
+    bb = jnp.einsum("bki,bkj->bij", b, b)
+    reduced = bb + jnp.einsum("biq,bir->bqr", c, sens)  # B_tᵀB_t - C_tᵀ H⁻¹ C_t
+    gq = jnp.einsum("bkq,bk->bq", b, r)
+    gp = jnp.einsum("bki,bk->bi", a, r)
+    grad = gq + jnp.einsum("biq,bi->bq", sens, gp)
+    return Bordered(0.5 * jnp.sum(r * r, axis=-1), jnp.sum(reduced, axis=0), jnp.sum(grad, axis=0), sens, hinv,
+                    gq, jnp.diagonal(reduced, axis1=-2, axis2=-1), h, c, gp, jnp.sum(bb, axis=0))
+
+
+def texel_costs(problem: TexelProblem, p, q, rtol: float):
+    """½‖r_t‖² of every texel of the tile (B,): :func:`texel_steps` with no step (its executable)."""
+    zero = jnp.zeros(p.shape[0], p.dtype)
+    return texel_steps(problem, p, q, zero, jnp.zeros(p.shape[0], bool), jnp.asarray(0, jnp.int32), rtol).cost

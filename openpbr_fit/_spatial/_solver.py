@@ -1,0 +1,284 @@
+"""The solver of the spatially varying problem: texels in batch, the shared parameters by Schur complement.
+
+Inner solve (q fixed): every texel's p_t by its own Levenberg-Marquardt iteration (:func:`._problem.texel_steps`),
+``block`` steps per call on full tiles of the texels that are still moving.  Between calls the host drops the
+texels that converged and packs the rest into full tiles again, so no texel waits for the slowest one and only
+the last tile of a pass is partly padding.
+
+Outer solve (the shared q): a damped Gauss-Newton step on the Schur complement of the texel blocks,
+(S + μ diag S) Δq = -b (:func:`._problem.bordered_terms`, summed over tiles), with each texel moved along its
+sensitivity, p_t + (dp_t/dq) Δq, and then re-solved by the inner solve at the new q (variable projection: the
+shared step sees every texel at its own optimum).  A step is kept where the total cost falls; otherwise μ grows.
+
+Memory is one tile's Jacobian at a time, plus the (T, P) unknowns and the (T, P, Q) sensitivities on the host.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, List, NamedTuple, Optional
+
+import numpy as np
+
+from .._aot import device_array
+from .._bsdf import Structure
+from ._layout import Texels
+from ._params import TexelPartition
+from ._problem import TexelProblem, bordered_terms, texel_costs, texel_steps
+
+__all__ = ["SpatialSolver", "SpatialSolution", "Tiles"]
+
+
+class Tiles:
+    """The texels' arrays cut into tiles of one shape on the device (the last one padded with weight 0)."""
+
+    def __init__(self, texels: Texels, partition: TexelPartition, structure: Structure, size: int, dtype):
+        self.texels, self.partition, self.structure, self.dtype = texels, partition, structure, dtype
+        self.size = max(1, min(size, texels.count))
+        lo, hi = partition.p_box()
+        self.p_lo, self.p_hi = device_array(lo, dtype), device_array(hi, dtype)
+
+    def of(self, rows: np.ndarray) -> "Tiles":
+        """The same tiles over the texels ``rows`` only (their tile size unchanged: the same executables)."""
+        sub = Tiles.__new__(Tiles)
+        sub.texels, sub.partition, sub.structure, sub.dtype = self.texels.subset(rows), self.partition, \
+            self.structure, self.dtype
+        sub.size, sub.p_lo, sub.p_hi = self.size, self.p_lo, self.p_hi
+        return sub
+
+    def problem(self, rows: np.ndarray) -> TexelProblem:
+        """The problem of texels ``rows`` (at most ``size``), padded to ``size`` with weight 0."""
+        pad = self.size - len(rows)
+        take = np.concatenate([rows, np.full(pad, rows[0], dtype=rows.dtype)]) if pad else rows
+        a = self.texels.take(take)
+        if pad:
+            a["weight"] = a["weight"].copy()
+            a["weight"][len(rows):] = 0.0
+        arrays = {k: device_array(v, self.dtype) for k, v in a.items()}
+        return TexelProblem(self.partition, self.structure, p_lo=self.p_lo, p_hi=self.p_hi, **arrays)
+
+    def pad(self, x: np.ndarray, n: int) -> np.ndarray:
+        """Rows ``x`` padded to ``size`` with copies of its first row."""
+        if len(x) == self.size:
+            return x
+        return np.concatenate([x, np.repeat(x[:1], self.size - len(x), axis=0)], axis=0)
+
+    def cut(self, rows: np.ndarray) -> List[np.ndarray]:
+        return [rows[i:i + self.size] for i in range(0, len(rows), self.size)]
+
+
+class Normal(NamedTuple):
+    """The bordered normal equations of every texel, on the host (see :func:`._problem.bordered_terms`)."""
+
+    cost: np.ndarray
+    sensitivity: np.ndarray
+    block_inverse: np.ndarray
+    shared_gradient: np.ndarray
+    shared_curvature: np.ndarray
+    block: np.ndarray
+    border: np.ndarray
+    texel_gradient: np.ndarray
+    schur: np.ndarray
+    gradient: np.ndarray
+    shared_block: np.ndarray
+
+    PER_TEXEL = ("cost", "sensitivity", "block_inverse", "shared_gradient", "shared_curvature", "block", "border",
+                 "texel_gradient")
+    SUMMED = ("schur", "gradient", "shared_block")
+
+
+class SpatialSolution(NamedTuple):
+    p: np.ndarray
+    """(T, P) every texel's unknowns."""
+    q: np.ndarray
+    """(Q,) the shared unknowns."""
+    cost: np.ndarray
+    """(T,) ½‖r_t‖² of every texel."""
+    converged: np.ndarray
+    """(T,) whether each texel's own solve converged."""
+    steps: int
+    """Texel steps run in all (the sum over texels of the steps each one took, counted per block)."""
+    outer: int
+    """Shared steps taken (accepted or not)."""
+    wall_time: float
+
+
+@dataclass(frozen=True)
+class SpatialSolver:
+    """Settings of the spatially varying solve (see the module)."""
+
+    tile: int = 4096
+    """Texels per tile (the kernels' batch; memory is one tile's Jacobian)."""
+    block: int = 4
+    """Texel steps per call between compactions."""
+    max_steps: int = 60
+    """At most this many steps per texel in each inner solve."""
+    rtol: float = 1e-6
+    """A texel converges when an accepted step lowers its cost by less than this share."""
+    prune_after: int = 8
+    """After this many steps a texel's starts that are already ``prune_ratio`` times costlier than its best
+    stop."""
+    prune_ratio: float = 3.0
+    outer_steps: int = 20
+    """At most this many shared steps."""
+    outer_rtol: float = 1e-6
+    restarts: int = 2
+    """Rounds of texels solved again at the new shared values (see :meth:`solve`)."""
+    restart_ratio: float = 3.0
+    """The texels solved again are those whose cost is this many times the median texel's (a texel's cost in
+    noise varies far less: the 0.999 quantile of χ²(45) is 1.8 times its median)."""
+    trace: Optional[Callable] = None
+    """Called with (shared step, cost before, cost after, damping) after each shared step (development)."""
+    """The shared steps stop when one lowers the total cost by less than this share."""
+
+    def inner(self, tiles: Tiles, p: np.ndarray, q: np.ndarray, progress: Optional[Callable] = None,
+              lanes: Optional[np.ndarray] = None, max_steps: Optional[int] = None,
+              prune: Optional[Callable[[np.ndarray], np.ndarray]] = None):
+        """Every lane's p at fixed q: (p, cost, converged, texel steps run).  A lane is a texel's solve from one
+        start: ``lanes`` (N,) the texel of each row of p (default: row i is texel i).  ``prune(cost)``: after
+        ``prune_after`` steps, the lanes to stop (bool (N,))."""
+        n = len(p)
+        lanes = np.arange(n) if lanes is None else np.asarray(lanes)
+        limit = self.max_steps if max_steps is None else max_steps
+        p = p.copy()
+        lam = np.full(n, 1e-3)
+        conv = np.zeros(n, dtype=bool)
+        cost = np.zeros(n)
+        qd = device_array(q, tiles.dtype)
+        block = device_array(self.block, np.int32)
+        active = np.arange(n)
+        done, steps = 0, 0
+        while len(active) and done < limit:
+            outs = []
+            for sel in tiles.cut(active):
+                prob = tiles.problem(lanes[sel])
+                outs.append((sel, texel_steps(prob, device_array(tiles.pad(p[sel], n), tiles.dtype), qd,
+                                              device_array(tiles.pad(lam[sel], n), tiles.dtype),
+                                              device_array(tiles.pad(conv[sel], n), bool), block, self.rtol)))
+            for sel, out in outs:  # (dispatched, then read)
+                k = len(sel)
+                p[sel] = np.asarray(out.p, dtype=float)[:k]
+                lam[sel] = np.asarray(out.damping, dtype=float)[:k]
+                cost[sel] = np.asarray(out.cost, dtype=float)[:k]
+                conv[sel] = np.asarray(out.converged)[:k]
+            steps += len(active) * self.block
+            done += self.block
+            if prune is not None and done == self.prune_after:
+                conv |= prune(cost)
+            active = np.flatnonzero(~conv)
+            if progress is not None:
+                progress(n - len(active), n)
+        return p, cost, conv, steps
+
+    def multistart(self, tiles: Tiles, starts: List[np.ndarray], q: np.ndarray,
+                   progress: Optional[Callable] = None):
+        """The inner solve from each of ``starts`` (each (T, P)), every texel keeping its best: (p, cost,
+        converged, texel steps run, which start won (T,))."""
+        t, k = len(starts[0]), len(starts)
+
+        def prune(cost):  # the starts already this much costlier than their texel's best stop
+            c = np.where(np.isfinite(cost), cost, np.inf).reshape(k, t)
+            return (c > self.prune_ratio * c.min(axis=0) + 1e-30).ravel()
+
+        p, cost, conv, steps = self.inner(tiles, np.concatenate(starts), q, progress,
+                                          lanes=np.tile(np.arange(t), k), prune=prune if k > 1 else None)
+        cost = np.where(np.isfinite(cost), cost, np.inf).reshape(len(starts), t)
+        best = np.argmin(cost, axis=0)
+        pick = best * t + np.arange(t)
+        return p[pick], cost[best, np.arange(t)], conv[pick], steps, best
+
+    def bordered(self, tiles: Tiles, p: np.ndarray, q: np.ndarray) -> "Normal":
+        """The bordered normal equations at (p, q) over every tile, on the host (a padding row has weight 0: its
+        residual and Jacobian are 0, so it adds nothing to the sums)."""
+        n = len(p)
+        qd = device_array(q, tiles.dtype)
+        outs = [(rows, bordered_terms(tiles.problem(rows), device_array(tiles.pad(p[rows], n), tiles.dtype), qd))
+                for rows in tiles.cut(np.arange(n))]
+        per = {name: [] for name in Normal.PER_TEXEL}
+        summed = {name: 0.0 for name in Normal.SUMMED}
+        for rows, o in outs:
+            k = len(rows)
+            for name in Normal.PER_TEXEL:
+                per[name].append(np.asarray(getattr(o, name), dtype=float)[:k])
+            for name in Normal.SUMMED:
+                summed[name] = summed[name] + np.asarray(getattr(o, name), dtype=float)
+        return Normal(**{k: np.concatenate(v) for k, v in per.items()}, **summed)
+
+    def solve(self, tiles: Tiles, starts: List[np.ndarray], q: np.ndarray, q_box,
+              progress: Optional[Callable] = None) -> SpatialSolution:
+        """The whole problem from the texels' ``starts`` (each (T, P): the inner solve keeps each texel's best)
+        and q: shared steps while they lower the total cost (:meth:`shared_steps`); then, up to ``restarts``
+        times, the texels far costlier than the median solved again from their starts and their own p at the new
+        q, and shared steps again where that lowered the cost by more than ``outer_rtol`` (texels fitted at a
+        poor first q keep minima that no shared step leaves: a coated sample's cost fell from 51 to 0.37)."""
+        t0 = time.perf_counter()
+        p, cost, conv, steps, _ = self.multistart(tiles, starts, q, progress)
+        outer = 0
+        for round_ in range(self.restarts + 1):
+            if not len(q):
+                break
+            if round_:
+                before = float(cost.sum())
+                worse = np.flatnonzero(cost > self.restart_ratio * np.median(cost))
+                if not len(worse):
+                    break
+                sub = tiles.of(worse)
+                p_w, cost_w, conv_w, more, _ = self.multistart(sub, [x[worse] for x in starts] + [p[worse]], q)
+                steps += more
+                p, cost, conv = p.copy(), cost.copy(), conv.copy()
+                p[worse], cost[worse], conv[worse] = p_w, cost_w, conv_w
+                if before - float(cost.sum()) <= self.outer_rtol * before:
+                    break
+            p, q, cost, conv, more, taken = self.shared_steps(tiles, p, q, cost, conv, q_box)
+            steps += more
+            outer += taken
+        return SpatialSolution(p, q, cost, conv, steps, outer, time.perf_counter() - t0)
+
+    def shared_steps(self, tiles: Tiles, p, q, cost, conv, q_box):
+        """Shared steps from (p, q) while they lower the total cost: (p, q, cost, converged, texel steps, shared
+        steps taken).  Each is a damped Gauss-Newton step on the Schur complement, (S + μ diag S) Δq = -b, every
+        texel moved along its sensitivity and then solved again at the new q (variable projection, Golub and
+        Pereyra 1973: the step is judged by the cost of every texel at its own optimum; judged after a few texel
+        steps only, good steps were rejected, and a joint damped step of (p, q) crept: a coated sample's cost
+        stayed 200 times the variable projection's after 60 steps)."""
+        outer, mu, steps = 0, 1e-3, 0
+        lo, hi = q_box
+        p_lo, p_hi = tiles.partition.p_box()
+        while outer < self.outer_steps:
+            eq = self.bordered(tiles, p, q)
+            s, b = eq.schur, eq.gradient
+            d = np.diag(s)
+            a = s + np.diag(mu * d + 1e-12 * max(d.mean(), 1e-30))
+            if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+                break
+            dq = -np.linalg.lstsq(a, b, rcond=None)[0]
+            q_new = np.clip(q + dq, lo, hi)
+            p_new = np.clip(p + np.einsum("tpq,q->tp", eq.sensitivity, q_new - q), p_lo, p_hi)
+            p_new, cost_new, conv_new, more = self.inner(tiles, p_new, q_new)
+            steps += more
+            outer += 1
+            total, total_new = float(cost.sum()), float(cost_new.sum())
+            if self.trace is not None:
+                self.trace(outer, total, total_new, mu)
+            if np.isfinite(total_new) and total_new < total:
+                p, q, cost, conv = p_new, q_new, cost_new, conv_new
+                mu = max(mu / 3.0, 1e-9)
+                if total - total_new <= self.outer_rtol * total:
+                    break
+            else:
+                mu *= 8.0
+                if mu > 1e8:
+                    break
+        return p, q, cost, conv, steps, outer
+
+    def costs(self, tiles: Tiles, p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        n = len(p)
+        qd = device_array(q, tiles.dtype)
+        outs = [(rows, texel_costs(tiles.problem(rows), device_array(tiles.pad(p[rows], n), tiles.dtype), qd,
+                                   self.rtol))
+                for rows in tiles.cut(np.arange(n))]
+        cost = np.zeros(n)
+        for rows, o in outs:
+            cost[rows] = np.asarray(o, dtype=float)[:len(rows)]
+        return cost

@@ -1,0 +1,173 @@
+"""Spatially varying fits (openpbr_fit.fit_maps): maps recovered from the synthetic captures.
+
+Every fit here is of a 32 x 32-texel window of a 128 x 128 capture in data_synthetic/ (1024 texels: one tile, so
+that the fits share their compiled kernels); the structure is given, but for the inlays, where the search chooses
+among the bases.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import openpbr_fit as opf
+from openpbr_fit._maps import NORMAL_MAP, MaterialMaps
+from openpbr_fit._spatial import MapsConfig, SpatialSearch
+
+DATA = Path(__file__).resolve().parents[1] / "data_synthetic"
+SIZE = 32
+
+
+def window(name: str, row: int, col: int, noise: float = 0.0, seed: int = 3) -> opf.Samples:
+    """The samples of a SIZE x SIZE window of a capture (optionally with multiplicative Gaussian noise)."""
+    samples = opf.load_samples(DATA / name)
+    w = samples.meta.width
+    pixel = np.asarray(samples.pixel)
+    r, c = pixel // w, pixel % w
+    sel = np.flatnonzero((r >= row) & (r < row + SIZE) & (c >= col) & (c < col + SIZE))
+    part = samples.select(sel)
+    if noise:
+        rng = np.random.default_rng(seed)
+        obs = np.asarray(part.observed) * (1.0 + noise * rng.standard_normal(np.shape(part.observed)))
+        part = opf.Samples.from_arrays(part.wo, part.wi, obs, part.illuminance, part.exposure, pixel=part.pixel,
+                                       image=part.image, meta=part.meta)
+    return part
+
+
+def truth(name: str) -> MaterialMaps:
+    return MaterialMaps.load(DATA / name / "ground_truth")
+
+
+def errors(result, gt: MaterialMaps, name: str) -> np.ndarray:
+    """Each covered texel's largest channel error of map ``name`` (the normal's: its angle in degrees)."""
+    cov = result.material.coverage
+    a, b = result.material.maps[name][cov], gt.maps[name][cov]
+    if name == NORMAL_MAP:
+        return np.degrees(np.arccos(np.clip(np.sum(a * b, axis=-1), -1.0, 1.0)))
+    return np.abs(a - b).reshape(len(a), -1).max(axis=1)
+
+
+def determined(result, name: str, limit: float) -> np.ndarray:
+    """The covered texels whose standard error of ``name`` is below ``limit`` (the ones the data determine)."""
+    cov = result.material.coverage
+    return result.material.std_errors[name][cov].reshape(int(cov.sum()), -1).max(axis=1) < limit
+
+
+@pytest.fixture(scope="module")
+def relief():
+    return fit_window("sv_relief", 48, 48, "dielectric")
+
+
+def fit_window(name, row, col, structure, **kwargs):
+    return opf.fit_maps(window(name, row, col, kwargs.pop("noise", 0.0)), structure=structure, **kwargs)
+
+
+def test_relief_maps_are_recovered_where_the_data_determine_them(relief):
+    gt = truth("sv_relief")
+    assert relief.structure == "dielectric"
+    for name in ("base_color", "specular_roughness"):
+        det = determined(relief, name, 0.005)
+        assert det.mean() > 0.9, f"{name}: only {det.mean():.1%} of texels determined"
+        assert np.mean(errors(relief, gt, name)[det] <= 0.01) >= 0.99, name
+    assert np.mean(errors(relief, gt, NORMAL_MAP) <= 1.0) >= 0.99
+    assert relief.metrics["relative_rmse"] < 0.01 and not relief.warnings
+
+
+def test_relief_decisions_map_what_varies_and_share_the_rest(relief):
+    d = relief.decisions
+    assert {n: d[n].decision for n in ("base_color", "specular_roughness", NORMAL_MAP)} == dict.fromkeys(
+        ("base_color", "specular_roughness", NORMAL_MAP), "map")
+    assert d["specular_ior"].decision == "shared"
+    assert abs(relief.material.material["specular_ior"] - 1.5) < 0.01
+    assert set(relief.material.maps) == {"base_color", "specular_roughness", NORMAL_MAP}
+
+
+def test_search_finds_the_inlays_mixed_base_and_its_metalness_map():
+    # the search over the bases alone (its layers are tested by the coated sample's fit): dielectric, metal and
+    # mixed, each judged on held-out images; the mixed base's metalness map then holds each texel's base
+    cfg = MapsConfig(search=SpatialSearch(layers=()))
+    result = opf.fit_maps(window("sv_inlays", 40, 40), config=cfg)
+    judged = {c["structure"]: c["heldout_cost"] for c in result.candidates}
+    assert set(judged) == {"dielectric", "metal", "mixed"}
+    assert result.structure == "mixed" and judged["mixed"] < 0.98 * min(judged["dielectric"], judged["metal"])
+    gt = truth("sv_inlays")
+    metal = gt.maps["base_metalness"][result.material.coverage]
+    assert 0.2 < metal.mean() < 0.8  # (the window holds both bases)
+    assert np.mean(errors(result, gt, "base_metalness") <= 0.01) >= 0.99
+    assert np.mean(errors(result, gt, "base_color") <= 0.01) >= 0.99
+    assert np.mean(errors(result, gt, "specular_roughness") <= 0.01) >= 0.99
+    assert result.decisions[NORMAL_MAP].decision == "shared"  # the inlays are flat: no normal map
+    assert NORMAL_MAP not in result.material.maps
+
+
+def test_coated_base_colour_and_shared_coat():
+    result = fit_window("sv_coated", 40, 40, "dielectric+coat")  # (its weight held at 1, FULL_LAYERS)
+    gt = truth("sv_coated")
+    assert np.mean(errors(result, gt, "base_color") <= 0.01) >= 0.99
+    shared = result.material.material
+    assert abs(shared["coat_roughness"] - 0.15) < 0.01 and abs(shared["coat_ior"] - 1.5) < 0.02
+    assert shared["coat_weight"] == 1.0 and result.decisions["coat_ior"].decision == "shared"
+
+
+def test_standard_errors_cover_the_truth_at_one_percent_noise():
+    result = fit_window("sv_relief", 48, 48, "dielectric", noise=0.01)
+    gt = truth("sv_relief")
+    cov = result.material.coverage
+    z = (result.material.maps["base_color"][cov] - gt.maps["base_color"][cov]) / np.maximum(
+        result.material.std_errors["base_color"][cov], 1e-12)
+    inside = np.mean(np.abs(z) <= 1.96)
+    assert 0.85 <= inside <= 0.99, inside  # nominal 95 %
+    assert 0.005 < result.metrics["sigma"] < 0.02
+
+
+def test_maps_fit_of_a_table_is_refused():
+    table = opf.Samples.from_arrays(np.tile([0.0, 0.0, 1.0], (8, 1)), np.tile([0.0, 0.0, 1.0], (8, 1)),
+                                    np.full((8, 3), 0.1))
+    with pytest.raises(ValueError, match="image space"):
+        opf.fit_maps(table)
+
+
+def test_result_saves_a_maps_folder_that_loads_and_validates(relief, tmp_path):
+    out = relief.save(tmp_path / "maps")
+    back = opf.load_material(out)
+    assert isinstance(back, MaterialMaps) and set(back.maps) == set(relief.material.maps)
+    doc = json.loads((out / "material.json").read_text())
+    assert doc["version"] == 2 and doc["fit"]["structure"] == "dielectric"
+    assert doc["fit"]["decisions"]["specular_ior"]["decision"] == "shared"
+    ok, message = opf.validate_mtlx_string((out / "material.mtlx").read_text())
+    assert ok, message
+
+
+@pytest.fixture(scope="module")
+def small_capture(tmp_path_factory):
+    """A 32 x 32-pixel capture of a window of the relief's ground truth, under the relief's own lights."""
+    folder = tmp_path_factory.mktemp("small")
+    doc = json.loads((DATA / "sv_relief" / "capture.json").read_text())
+    scale = SIZE / doc["camera"]["width"]
+    doc["camera"].update(width=SIZE, height=SIZE, ortho_height=doc["camera"]["ortho_height"] * scale)
+    doc.pop("mask", None)
+    (folder / "scene.json").write_text(json.dumps(doc))
+    gt = truth("sv_relief")
+    lo = (gt.shape[0] - SIZE) // 2
+    window_maps = {k: v[lo:lo + SIZE, lo:lo + SIZE] for k, v in gt.maps.items()}
+    opf.write_capture(folder / "capture", MaterialMaps(gt.material, window_maps), folder / "scene.json")
+    return folder / "capture"
+
+
+def test_command_line_writes_a_maps_folder_and_keeps_it(small_capture, tmp_path):
+    from openpbr_fit._cli import main
+
+    out = tmp_path / "maps"
+    assert main(["fit", str(small_capture), "--maps", str(out), "--structure", "dielectric", "--quiet"]) == 0
+    back = opf.load_material(out)
+    assert isinstance(back, MaterialMaps) and back.shape == (SIZE, SIZE)
+    assert {"base_color", "specular_roughness", NORMAL_MAP} <= set(back.maps)
+    assert back.fit["structure"] == "dielectric" and back.fit["metrics"]["relative_rmse"] < 0.01
+    before = (out / "material.json").read_bytes()
+    assert main(["fit", str(small_capture), "--maps", str(out), "--structure", "dielectric", "--quiet"]) == 2
+    assert (out / "material.json").read_bytes() == before  # (not replaced without --force)
+    assert main(["fit", str(small_capture), "--maps", str(tmp_path / "m2"), "-o", str(tmp_path / "x.json")]) == 2
+    assert not (tmp_path / "m2").exists() and not (tmp_path / "x.json").exists()
