@@ -47,6 +47,9 @@ class MapsConfig:
     """The settings of a spatially varying fit."""
 
     solver: SpatialSolver = field(default_factory=SpatialSolver)
+    search_solver: SpatialSolver = field(default_factory=lambda: SpatialSolver(outer_steps=10, restarts=1))
+    """The search's candidates' solve (fewer shared steps: the search ranks them; the chosen one is solved again
+    with ``solver``)."""
     search: SpatialSearch = field(default_factory=SpatialSearch)
     test: MapTest = field(default_factory=MapTest)
     heldout_every: int = 5
@@ -134,17 +137,20 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
         sub_starts = _starts(sub_train)
 
         def candidate(key: SpatialKey) -> CandidateFit:
-            c = solve_candidate(key, sub_train, sub_starts, est, cfg.solver, normals, jdt, masking, fixed)
+            c = solve_candidate(key, sub_train, sub_starts, est, cfg.search_solver, normals, jdt, masking, fixed)
             c.heldout_cost = heldout_cost(c, sub_held, cfg.solver) if held.any() else c.cost
             return c
 
+        whole = texels.subset(sub)  # (the subset on every image)
+        whole_starts = sub_starts if not held.any() else _starts(whole)
         if structure == "auto":
             key, seen = cfg.search.run(candidate, say)
-            first = None
+            # the chosen structure's subset on every image, from the search's shared values, with every step
+            first = solve_candidate(key, whole, whole_starts, est, cfg.solver, normals, jdt, masking, fixed,
+                                    shared_start=seen[key].solution.q)
         else:  # a given structure: its subset fitted on every image (nothing to judge on held-out ones)
             key = SpatialKey.parse(structure)
-            first = solve_candidate(key, texels.subset(sub), sub_starts if not held.any() else _starts(
-                texels.subset(sub)), est, cfg.solver, normals, jdt, masking, fixed)
+            first = solve_candidate(key, whole, whole_starts, est, cfg.solver, normals, jdt, masking, fixed)
             seen = {key: first}
         candidates = [{"structure": k.label, "training_cost": c.cost, "heldout_cost": c.heldout_cost}
                       for k, c in seen.items()]
@@ -154,14 +160,14 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
                 progress("texels", done, total)
 
         every_start = _starts(texels)
-        if first is not None and len(sub) == texels.count:
+        if len(sub) == texels.count:
             final = first  # (the subset is every texel)
         else:
             # every texel at the subset's shared values, then a few shared steps over every texel (coarse to
             # fine: the shared steps' texel solves are the cost of a fit, and a subset determines a few values)
             every = replace(cfg.solver, outer_steps=cfg.final_shared_steps, restarts=0)
             final = solve_candidate(key, texels, every_start, est, every, normals, jdt, masking, fixed,
-                                    progress=bar, shared_start=seen[key].solution.q)
+                                    progress=bar, shared_start=first.solution.q)
         final, decisions = _decide(final, texels, every_start, est, cfg, normals, jdt, masking, fixed, bar, say)
         maps, std, values, sigma2, m = _maps_of(final, texels, cfg)
     cost = final.cost

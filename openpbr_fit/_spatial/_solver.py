@@ -123,6 +123,8 @@ class SpatialSolver:
     outer_steps: int = 20
     """At most this many shared steps."""
     outer_rtol: float = 1e-6
+    floor_cost: float = 0.5e-8
+    """The shared steps stop when the cost per residual is below this (a residual RMS of 1e-4)."""
     restarts: int = 2
     """Rounds of texels solved again at the new shared values (see :meth:`solve`)."""
     restart_ratio: float = 3.0
@@ -245,6 +247,7 @@ class SpatialSolver:
         outer, mu, steps = 0, 1e-3, 0
         lo, hi = q_box
         p_lo, p_hi = tiles.partition.p_box()
+        m = int(np.sum(tiles.texels.arrays["weight"] > 0))  # the residuals
         while outer < self.outer_steps:
             eq = self.bordered(tiles, p, q)
             s, b = eq.schur, eq.gradient
@@ -253,12 +256,16 @@ class SpatialSolver:
             if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
                 break
             dq = -np.linalg.lstsq(a, b, rcond=None)[0]
+            total = float(cost.sum())
+            promised = -(b @ dq + 0.5 * dq @ s @ dq)
+            if promised <= self.outer_rtol * total or total <= self.floor_cost * m:
+                break  # (the Gauss-Newton model promises no gain, or the residuals are below the floor)
             q_new = np.clip(q + dq, lo, hi)
             p_new = np.clip(p + np.einsum("tpq,q->tp", eq.sensitivity, q_new - q), p_lo, p_hi)
             p_new, cost_new, conv_new, more = self.inner(tiles, p_new, q_new)
             steps += more
             outer += 1
-            total, total_new = float(cost.sum()), float(cost_new.sum())
+            total_new = float(cost_new.sum())
             if self.trace is not None:
                 self.trace(outer, total, total_new, mu)
             if np.isfinite(total_new) and total_new < total:
