@@ -31,6 +31,7 @@ SECTIONS: Dict[str, str] = {
     "fit-time-breakdown": "performance.md",
     "error-vs-runtime": "performance.md",
     "scaling": "performance.md",
+    "svbrdf-scaling": "maps.md",
 }
 
 

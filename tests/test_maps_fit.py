@@ -171,3 +171,21 @@ def test_command_line_writes_a_maps_folder_and_keeps_it(small_capture, tmp_path)
     assert (out / "material.json").read_bytes() == before  # (not replaced without --force)
     assert main(["fit", str(small_capture), "--maps", str(tmp_path / "m2"), "-o", str(tmp_path / "x.json")]) == 2
     assert not (tmp_path / "m2").exists() and not (tmp_path / "x.json").exists()
+
+
+def test_a_homogeneous_fit_hints_at_maps_where_its_residual_is_a_per_pixel_pattern():
+    from types import SimpleNamespace
+
+    from openpbr_fit._fit import MAPS_HINT, maps_hint
+
+    rng = np.random.default_rng(0)
+    pixels, images = 400, 16
+    capture = SimpleNamespace(meta=SimpleNamespace(source="capture"),
+                              pixel=np.repeat(np.arange(pixels), images))
+    noise = 0.01 * rng.standard_normal((pixels * images, 3))
+    texture = np.repeat(0.05 * rng.standard_normal((pixels, 3)), images, axis=0)  # the same under every light
+    assert maps_hint(capture, noise) is None
+    hint = maps_hint(capture, noise + texture)
+    assert hint is not None and hint.startswith(MAPS_HINT) and "--maps" in hint
+    table = SimpleNamespace(meta=SimpleNamespace(source="table"), pixel=capture.pixel)
+    assert maps_hint(table, noise + texture) is None  # (a table has no pixels)

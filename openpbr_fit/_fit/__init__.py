@@ -30,8 +30,8 @@ from .._bsdf import MASKINGS, structure_of
 from ._config import FitConfig, NoiseConfig, RefineConfig, SearchConfig, StartsConfig, UncertaintyConfig
 from ._data import (WEIGHT_FLOOR, FitData, FitOptions, Log, Split, check_options, load, origin, prepare, resolved,
                     split)
-from ._noise import (MISFIT, Whiteness, chroma, direction_pairs, grazing_excess, joined_pairs, layer_order,
-                     misfit_warning, neighbour_pairs, rounding, search_subset, whiteness)
+from ._noise import (MAPS_HINT, MISFIT, Whiteness, chroma, direction_pairs, grazing_excess, joined_pairs,
+                     layer_order, maps_hint, misfit_warning, neighbour_pairs, rounding, search_subset, whiteness)
 from ._plausible import base_problem, layer_problem, warnings_for
 from ._problem import (MIXED_SHARE, RESIDUALS, Chunks, Problem, Step, as_dtype_values, curvature, dx_du, floors,
                        lm_run, normal_equations, prediction, residual_of, residual_weighted, summed_curvature,
@@ -56,7 +56,8 @@ __all__ = [
     "split", "Split", "build_problem", "ProblemSetup", "Start", "FilmGrid", "layer_starts", "Problem", "Chunks",
     "normal_equations", "weights", "floors", "residual_of", "as_dtype_values",
     # the noise tests, the order of a round, the checks of a layer, the report's measures
-    "whiteness", "Whiteness", "neighbour_pairs", "direction_pairs", "joined_pairs", "search_subset", "rounding", "chroma",
+    "whiteness", "Whiteness", "MAPS_HINT", "maps_hint", "neighbour_pairs", "direction_pairs", "joined_pairs",
+    "search_subset", "rounding", "chroma",
     "grazing_excess", "layer_order", "misfit_warning", "layer_problem", "base_problem", "warnings_for", "metrics",
     # the kernels and the solve's pieces
     "lm_run", "Step", "curvature", "prediction", "dx_du", "summed_curvature", "summed_normal_equations",
@@ -193,6 +194,12 @@ def report(answer: Solution, candidates, d: FitData, parts: Split, samples, o: F
                             cfg.search.significance, cfg.noise, images=samples.meta.source == "capture")
     if misfit:
         warnings.append(misfit)
+        residual = (pred - np.asarray(samples.observed, dtype=float)) / (
+            np.abs(np.asarray(samples.observed, dtype=float)) + o.weight_floor * np.mean(
+                np.abs(np.asarray(samples.observed, dtype=float)), axis=0))
+        hint = maps_hint(samples, residual, cfg.noise)
+        if hint:
+            warnings.append(hint)
     values = answer.material.parameters
     best = answer.candidate
     result = FitResult(

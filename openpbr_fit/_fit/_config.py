@@ -110,6 +110,9 @@ class NoiseConfig:
     """The largest share of the cost a layer could still fit, shown by the correlation (= layer_min_gain)."""
     isolation: float = 15.0
     """The largest residuals' squares at most this times their neighbours' (noise 4-7, spikes 60-80)."""
+    maps_share: float = 0.5
+    """A capture's misfit whose squared residual lies this much in the pixels' own offsets (the same under every
+    light) is reported as a texture (``_noise.maps_hint``: the relief capture's homogeneous fit, 51 % error)."""
     min_pairs: int = 200
     """The test needs at least this many neighbour pairs."""
     samples: int = 60000

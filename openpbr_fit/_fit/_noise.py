@@ -265,3 +265,34 @@ def joined_pairs(pairs: Optional[np.ndarray], more: Optional[np.ndarray], offset
     if more is None or len(more) == 0:
         return pairs
     return more + offset if pairs is None else np.concatenate([pairs, more + offset])
+
+
+MAPS_HINT = "the residual has the same pattern under every light"
+"""The start of the warning that a capture's misfit looks spatial (:func:`maps_hint`)."""
+
+
+def maps_hint(samples, residual: np.ndarray, noise: NoiseConfig = NoiseConfig()) -> Optional[str]:
+    """A warning that a capture's residual is a per-pixel pattern, the same under every light (a texture the
+    homogeneous material cannot hold), suggesting ``--maps``; or None.
+
+    The share of the squared residual in the pixels' mean residuals (over their images) is about 1/K for noise
+    over K images per pixel; the hint is given where it exceeds both ``noise.maps_share`` and three times that."""
+    if samples.meta.source != "capture":
+        return None
+    pixel = np.asarray(samples.pixel)
+    r = np.asarray(residual, dtype=float).reshape(len(pixel), -1)
+    total = float(np.sum(r * r))
+    if total <= 0 or len(pixel) == 0:
+        return None
+    index, inverse, counts = np.unique(pixel, return_inverse=True, return_counts=True)
+    if np.median(counts) < 4:
+        return None
+    sums = np.zeros((len(index), r.shape[1]))
+    np.add.at(sums, inverse, r)
+    share = float(np.sum(sums * sums / counts[:, None]) / total)
+    chance = float(np.mean(1.0 / counts))
+    if share < max(noise.maps_share, 3.0 * chance):
+        return None
+    return (f"{MAPS_HINT}: {100 * share:.0f} % of the squared residual is each pixel's own offset, the same in "
+            f"all its images (noise would put about {100 * chance:.0f} % there); the sample's material varies over "
+            "its surface: fit texture maps with --maps OUTDIR (openpbr_fit.fit_maps)")

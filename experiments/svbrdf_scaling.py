@@ -1,0 +1,180 @@
+"""Spatially varying fits: wall time, compile time, texel steps, peak memory and map error against the number of
+texels and of lights.
+
+    python experiments/svbrdf_scaling.py [--quick] [--out DIR] [--no-docs]
+
+Every capture is rendered here (rendering not timed) from a synthetic capture's ground-truth maps, resampled to
+S x S texels (nearest texel), under the first L of its 16 point lights, with the same orthographic top view; the
+relief (``sv_relief``: a dielectric with a roughness pattern and a normal-map relief) for the default structure,
+the coated sample (``sv_coated``) for a layered one.  Each configuration runs in a fresh subprocess, which fits
+the capture twice with ``openpbr_fit.fit_maps(folder, structure=...)`` (float32): the first fit includes the
+compiles, the second reuses them (compile = first - second wall time).  It reports the texel steps, the peak
+resident memory (``ru_maxrss``), and the share of texels within 0.01 of the truth in base colour and roughness
+(those whose standard error is below 0.005: the ones the data determine) and within 1 degree in the normal.
+
+Writes DIR/svbrdf_scaling.md, .csv and .png, and the docs section ``svbrdf-scaling`` (docs/maps.md) unless
+``--quick`` or ``--no-docs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "experiments"))
+
+SECTION = "svbrdf-scaling"
+FULL = [("sv_relief", "dielectric", s, l) for s in (64, 128, 256) for l in (8, 16)] + [
+    ("sv_relief", "dielectric", 128, 32), ("sv_coated", "dielectric+coat", 64, 16), ("sv_coated", "dielectric+coat", 128, 16)]
+QUICK = [("sv_relief", "dielectric", 32, 16), ("sv_relief", "dielectric", 64, 16)]
+
+
+def render(name: str, size: int, lights: int, folder: Path) -> Path:
+    """A capture of ``name``'s ground truth resampled to size x size texels under its first ``lights`` lights."""
+    from openpbr_fit import write_capture
+    from openpbr_fit._maps import MaterialMaps
+
+    source = ROOT / "data_synthetic" / name
+    gt = MaterialMaps.load(source / "ground_truth")
+    doc = json.loads((source / "capture.json").read_text())
+    doc.pop("mask", None)
+    doc["camera"].update(width=size, height=size)
+    doc["images"] = doc["images"][:lights]
+    scene = folder / "scene.json"
+    scene.write_text(json.dumps(doc))
+    take = (np.arange(size) * gt.shape[0]) // size
+    maps = {k: v[np.ix_(take, take)] for k, v in gt.maps.items()}
+    out = folder / "capture"
+    write_capture(out, MaterialMaps(gt.material, maps), scene)
+    MaterialMaps(gt.material, maps).save(folder / "truth")
+    return out
+
+
+def one(args) -> dict:
+    """One configuration, in this process (see the module)."""
+    import openpbr_fit as opf
+    from openpbr_fit._maps import NORMAL_MAP, MaterialMaps
+
+    name, structure, size, lights = args
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = render(name, size, lights, Path(tmp))
+        truth = MaterialMaps.load(Path(tmp) / "truth")
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        walls, result = [], None
+        for _ in range(2):
+            t0 = time.perf_counter()
+            result = opf.fit_maps(folder, structure=structure)
+            walls.append(time.perf_counter() - t0)
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    mm, cov = result.material, result.material.coverage
+    row = {"capture": name, "structure": structure, "texels": size * size, "lights": lights,
+           "cold_s": walls[0], "warm_s": walls[1], "compile_s": max(walls[0] - walls[1], 0.0),
+           "texel_steps": result.metrics["texel_steps"], "shared_steps": result.metrics["shared_steps"],
+           "relative_rmse": result.metrics["relative_rmse"], "peak_rss_mb": rss / 1024.0,
+           "rss_before_fit_mb": rss0 / 1024.0, "maps": ",".join(mm.maps)}
+    for key in ("base_color", "specular_roughness"):
+        if key in mm.maps:
+            err = np.abs(mm.maps[key][cov] - truth.maps[key][cov]).reshape(int(cov.sum()), -1).max(1)
+            det = mm.std_errors[key][cov].reshape(int(cov.sum()), -1).max(1) < 0.005
+            row[f"{key}_ok"] = float(np.mean(err[det] <= 0.01)) if det.any() else float("nan")
+            row[f"{key}_determined"] = float(np.mean(det))
+    if NORMAL_MAP in mm.maps and NORMAL_MAP in truth.maps:
+        dot = np.clip(np.sum(mm.maps[NORMAL_MAP][cov] * truth.maps[NORMAL_MAP][cov], -1), -1, 1)
+        row["normal_ok"] = float(np.mean(np.degrees(np.arccos(dot)) <= 1.0))
+    return row
+
+
+def table(rows) -> str:
+    head = ("| capture | structure | texels | lights | cold wall | compile | warm wall | texel steps | peak RSS | "
+            "relative RMSE | colour ok | roughness ok | normal ok |")
+    out = [head, "|" + "---|" * 13]
+    for r in rows:
+        def pct(k):
+            v = r.get(k)
+            return "—" if v is None or v != v else f"{100 * v:.1f} %"
+        out.append(f"| {r['capture']} | {r['structure']} | {r['texels']} ({int(r['texels'] ** 0.5)}²) | "
+                   f"{r['lights']} | {r['cold_s']:.1f} s | {r['compile_s']:.1f} s | {r['warm_s']:.1f} s | "
+                   f"{r['texel_steps']:,} | {r['peak_rss_mb']:.0f} MB | {r['relative_rmse']:.2g} | "
+                   f"{pct('base_color_ok')} | {pct('specular_roughness_ok')} | {pct('normal_ok')} |")
+    return "\n".join(out)
+
+
+def plot(rows, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for (cap, lights), group in _groups(rows).items():
+        group = sorted(group, key=lambda r: r["texels"])
+        ax.loglog([r["texels"] for r in group], [r["warm_s"] for r in group], "o-", label=f"{cap}, {lights} lights")
+    ax.set_xlabel("texels")
+    ax.set_ylabel("warm wall time (s)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def _groups(rows):
+    out = {}
+    for r in rows:
+        out.setdefault((r["capture"], r["lights"]), []).append(r)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--no-docs", action="store_true")
+    ap.add_argument("--one", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(one(json.loads(args.one))))
+        return 0
+    rows = []
+    for config in (QUICK if args.quick else FULL):
+        proc = subprocess.run([sys.executable, __file__, "--one", json.dumps(config)], capture_output=True,
+                              text=True, env={**os.environ, "OPENPBR_FIT_NO_CACHE": "1"})
+        if proc.returncode:
+            print(proc.stderr[-3000:], file=sys.stderr)
+            return 1
+        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        print(table(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = (table(rows) + "\n\nWall times on this machine (2 CPU cores, float32), each configuration in a fresh "
+            "process: cold includes the compiles, warm is a second fit in the same process; texel steps are "
+            "those of the final fit over every texel; ok: the share of texels within 0.01 of the truth (of those "
+            "whose standard error is below 0.005) and within 1° in the normal.  Written by "
+            "`experiments/svbrdf_scaling.py`.\n\n![warm wall time against texels](../experiments/results/"
+            "svbrdf_scaling.png)")
+    (out / "svbrdf_scaling.md").write_text(text + "\n")
+    with open(out / "svbrdf_scaling.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=sorted({k for r in rows for k in r}))
+        w.writeheader()
+        w.writerows(rows)
+    plot(rows, out / "svbrdf_scaling.png")
+    if not (args.quick or args.no_docs):
+        from _docs import replace_section
+
+        replace_section(SECTION, text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
