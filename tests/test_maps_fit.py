@@ -1,6 +1,6 @@
 """Spatially varying fits (openpbr_fit.fit_maps): maps recovered from the synthetic captures.
 
-Every fit here is of a 32 x 32-texel window of a 128 x 128 capture in data_synthetic/ (1024 texels: one tile, so
+Every fit here is of a 24 x 24-texel window of a 128 x 128 capture in data_synthetic/ (576 texels: one tile, so
 that the fits share their compiled kernels); the structure is given, but for the inlays, where the search chooses
 among the bases.
 """
@@ -18,7 +18,7 @@ from openpbr_fit._maps import NORMAL_MAP, MaterialMaps
 from openpbr_fit._spatial import MapsConfig, SpatialSearch
 
 DATA = Path(__file__).resolve().parents[1] / "data_synthetic"
-SIZE = 32
+SIZE = 24
 
 
 def window(name: str, row: int, col: int, noise: float = 0.0, seed: int = 3) -> opf.Samples:

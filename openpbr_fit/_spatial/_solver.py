@@ -108,8 +108,9 @@ class SpatialSolution(NamedTuple):
 class SpatialSolver:
     """Settings of the spatially varying solve (see the module)."""
 
-    tile: int = 4096
-    """Texels per tile (the kernels' batch; memory is one tile's Jacobian)."""
+    tile: int = 1024
+    """Texels per tile (the kernels' batch; memory is one tile's Jacobian).  The search's subset has as many
+    texels, so the whole capture's fit reuses the executables its subset compiled."""
     block: int = 4
     """Texel steps per call between compactions."""
     max_steps: int = 60
