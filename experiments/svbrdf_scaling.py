@@ -36,9 +36,14 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
 SECTION = "svbrdf-scaling"
-FULL = [("sv_relief", "dielectric", s, l) for s in (64, 128, 256) for l in (8, 16)] + [
-    ("sv_relief", "dielectric", 128, 32), ("sv_coated", "dielectric+coat", 64, 16), ("sv_coated", "dielectric+coat", 128, 16)]
-QUICK = [("sv_relief", "dielectric", 32, 16), ("sv_relief", "dielectric", 64, 16)]
+FULL = [("sv_relief", "dielectric", 64, 16, True), ("sv_relief", "dielectric", 128, 8, False),
+        ("sv_relief", "dielectric", 128, 16, False), ("sv_relief", "dielectric", 128, 32, False),
+        ("sv_relief", "dielectric", 256, 16, False), ("sv_coated", "dielectric+coat", 64, 16, True),
+        ("sv_coated", "dielectric+coat", 128, 16, False)]
+"""(capture, structure, texels per side, lights, whether to fit twice to measure the compile time).  The kernels
+work on tiles of 1024 texels whatever the capture's size, so a structure's compile time is measured once, at
+64², and the other sizes are fitted once (cold, in a fresh process)."""
+QUICK = [("sv_relief", "dielectric", 32, 16, True), ("sv_relief", "dielectric", 64, 16, False)]
 
 
 def render(name: str, size: int, lights: int, folder: Path) -> Path:
@@ -67,20 +72,21 @@ def one(args) -> dict:
     import openpbr_fit as opf
     from openpbr_fit._maps import NORMAL_MAP, MaterialMaps
 
-    name, structure, size, lights = args
+    name, structure, size, lights, twice = args
     with tempfile.TemporaryDirectory() as tmp:
         folder = render(name, size, lights, Path(tmp))
         truth = MaterialMaps.load(Path(tmp) / "truth")
         rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         walls, result = [], None
-        for _ in range(2):
+        for _ in range(2 if twice else 1):
             t0 = time.perf_counter()
             result = opf.fit_maps(folder, structure=structure)
             walls.append(time.perf_counter() - t0)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     mm, cov = result.material, result.material.coverage
     row = {"capture": name, "structure": structure, "texels": size * size, "lights": lights,
-           "cold_s": walls[0], "warm_s": walls[1], "compile_s": max(walls[0] - walls[1], 0.0),
+           "cold_s": walls[0], "warm_s": walls[-1] if twice else float("nan"),
+           "compile_s": max(walls[0] - walls[1], 0.0) if twice else float("nan"),
            "texel_steps": result.metrics["texel_steps"], "shared_steps": result.metrics["shared_steps"],
            "relative_rmse": result.metrics["relative_rmse"], "peak_rss_mb": rss / 1024.0,
            "rss_before_fit_mb": rss0 / 1024.0, "maps": ",".join(mm.maps)}
@@ -104,8 +110,10 @@ def table(rows) -> str:
         def pct(k):
             v = r.get(k)
             return "—" if v is None or v != v else f"{100 * v:.1f} %"
+        def sec(k):
+            return "—" if r[k] != r[k] else f"{r[k]:.1f} s"
         out.append(f"| {r['capture']} | {r['structure']} | {r['texels']} ({int(r['texels'] ** 0.5)}²) | "
-                   f"{r['lights']} | {r['cold_s']:.1f} s | {r['compile_s']:.1f} s | {r['warm_s']:.1f} s | "
+                   f"{r['lights']} | {sec('cold_s')} | {sec('compile_s')} | {sec('warm_s')} | "
                    f"{r['texel_steps']:,} | {r['peak_rss_mb']:.0f} MB | {r['relative_rmse']:.2g} | "
                    f"{pct('base_color_ok')} | {pct('specular_roughness_ok')} | {pct('normal_ok')} |")
     return "\n".join(out)
@@ -120,9 +128,10 @@ def plot(rows, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 4))
     for (cap, lights), group in _groups(rows).items():
         group = sorted(group, key=lambda r: r["texels"])
-        ax.loglog([r["texels"] for r in group], [r["warm_s"] for r in group], "o-", label=f"{cap}, {lights} lights")
+        ax.loglog([r["texels"] for r in group], [r["cold_s"] for r in group], "o-",
+                  label=f"{cap}, {lights} lights")
     ax.set_xlabel("texels")
-    ax.set_ylabel("warm wall time (s)")
+    ax.set_ylabel("wall time, compiles included (s)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -158,11 +167,12 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     text = (table(rows) + "\n\nWall times on this machine (2 CPU cores, float32), each configuration in a fresh "
-            "process: cold includes the compiles, warm is a second fit in the same process; texel steps are "
-            "those of the final fit over every texel; ok: the share of texels within 0.01 of the truth (of those "
-            "whose standard error is below 0.005) and within 1° in the normal.  Written by "
-            "`experiments/svbrdf_scaling.py`.\n\n![warm wall time against texels](../experiments/results/"
-            "svbrdf_scaling.png)")
+            "process: cold includes the compiles; warm (where measured) is a second fit in the same process, and "
+            "compile = cold - warm, the same for every size of a structure (its kernels work on tiles of 1024 "
+            "texels); texel steps are those of the final fit over every texel; peak RSS includes the rendered "
+            "capture; ok: the share of texels within 0.01 of the truth (of those whose standard error is below "
+            "0.005) and within 1° in the normal.  Written by `experiments/svbrdf_scaling.py`.\n\n"
+            "![wall time against texels](../experiments/results/svbrdf_scaling.png)")
     (out / "svbrdf_scaling.md").write_text(text + "\n")
     with open(out / "svbrdf_scaling.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=sorted({k for r in rows for k in r}))
