@@ -32,6 +32,7 @@ SECTIONS: Dict[str, str] = {
     "error-vs-runtime": "performance.md",
     "scaling": "performance.md",
     "svbrdf-scaling": "maps.md",
+    "svbrdf-alternatives": "maps.md",
 }
 
 
