@@ -15,9 +15,10 @@ at roughness 0.3 (the first of ``texel_starts``):
   the fit's four starts (labelled: it is the fit's texel solve, but not from the same single start);
 * ``optx-lm (vmap)``: ``jax.vmap`` over ``optimistix.least_squares`` with ``optimistix.LevenbergMarquardt(rtol=1e-6,
   atol=1e-8)`` per texel (the residual ``TexelProblem.residual``), the whole vmapped solve jitted, ``max_steps``
-  enough for every texel to converge.  Under vmap the while loop runs until the slowest texel stops: the table
-  gives the texel steps run (texels x loop iterations) and those the texels needed (the sum of their own
-  ``num_steps``);
+  200 (in a development run of the 64 x 64 window the texels needed a median of 21 steps, a 99th percentile of 43,
+  and one or two never met the solver's stop test, so the loop ran to its limit).  Under vmap the while loop runs
+  until the slowest texel stops: the table gives the texel steps run (texels x loop iterations) and those the
+  texels needed (the sum of their own ``num_steps``);
 * ``adam``: Adam (written here) on the sum of every texel's cost, on the unconstrained p (kept within the
   unknowns' box, as ours), at a few learning rates, in jitted chunks of steps, up to a step and a time limit.
 
