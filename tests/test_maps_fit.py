@@ -74,6 +74,12 @@ def test_relief_maps_are_recovered_where_the_data_determine_them(relief):
         assert np.mean(errors(relief, gt, name)[det] <= 0.01) >= 0.99, name
     assert np.mean(errors(relief, gt, NORMAL_MAP) <= 1.0) >= 0.99
     assert relief.metrics["relative_rmse"] < 0.01 and not relief.warnings
+    # the texels outside the window have no samples: uncovered, and filled with the covered texels' mean
+    cov = relief.material.coverage
+    assert cov.sum() == SIZE * SIZE
+    colour = relief.material.maps["base_color"]
+    np.testing.assert_allclose(colour[~cov], np.broadcast_to(colour[cov].mean(0), colour[~cov].shape), atol=1e-12)
+    assert np.all(relief.material.maps[NORMAL_MAP][~cov] == [0.0, 0.0, 1.0])
 
 
 def test_relief_decisions_map_what_varies_and_share_the_rest(relief):
@@ -189,3 +195,18 @@ def test_a_homogeneous_fit_hints_at_maps_where_its_residual_is_a_per_pixel_patte
     assert hint is not None and hint.startswith(MAPS_HINT) and "--maps" in hint
     table = SimpleNamespace(meta=SimpleNamespace(source="table"), pixel=capture.pixel)
     assert maps_hint(table, noise + texture) is None  # (a table has no pixels)
+
+
+def test_progress_bar_counts_texels_and_their_rate():
+    import io
+
+    from openpbr_fit._progress import Bar
+
+    out = io.StringIO()
+    bar = Bar(out, every=0.0)
+    bar.update("texels", 250, 1000)
+    bar.update("texels", 1000, 1000)
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert len(lines) == 2 and "250/1000 ( 25 %)" in lines[0] and "left" in lines[0]
+    assert "1000/1000 (100 %)" in lines[1] and "left" not in lines[1] and "/s" in lines[1]
