@@ -4,7 +4,8 @@ texels and of lights.
     python experiments/svbrdf_scaling.py [--quick] [--out DIR] [--no-docs]
 
 Every capture is rendered here (rendering not timed) from a synthetic capture's ground-truth maps, resampled to
-S x S texels (nearest texel), under the first L of its 16 point lights, with the same orthographic top view; the
+S x S texels (nearest texel), under the first L of its 16 point lights (32: those and the same turned by half
+their azimuth spacing), with the same orthographic top view; the
 relief (``sv_relief``: a dielectric with a roughness pattern and a normal-map relief) for the default structure,
 the coated sample (``sv_coated``) for a layered one.  Each configuration runs in a fresh subprocess, which fits
 the capture twice with ``openpbr_fit.fit_maps(folder, structure=...)`` (float32): the first fit includes the
@@ -46,6 +47,23 @@ work on tiles of 1024 texels whatever the capture's size, so a structure's compi
 QUICK = [("sv_relief", "dielectric", 32, 16, True), ("sv_relief", "dielectric", 64, 16, False)]
 
 
+def more_lights(images, count: int):
+    """The first ``count`` image entries; beyond the capture's own, copies of its lights turned about the view
+    axis by half their azimuth spacing (a second ring of the dome, in between the first's lights)."""
+    out = [dict(e) for e in images[:count]]
+    turn = np.pi / len(images)
+    c, s = np.cos(turn), np.sin(turn)
+    while len(out) < count:
+        entry = json.loads(json.dumps(images[len(out) % len(images)]))
+        for light in entry["lights"]:
+            key = "position" if "position" in light else "direction"
+            x, y, z = light[key]
+            light[key] = [c * x - s * y, s * x + c * y, z]
+        entry["file"] = f"images/{len(out):03d}.exr"
+        out.append(entry)
+    return out
+
+
 def render(name: str, size: int, lights: int, folder: Path) -> Path:
     """A capture of ``name``'s ground truth resampled to size x size texels under its first ``lights`` lights."""
     from openpbr_fit import write_capture
@@ -56,7 +74,7 @@ def render(name: str, size: int, lights: int, folder: Path) -> Path:
     doc = json.loads((source / "capture.json").read_text())
     doc.pop("mask", None)
     doc["camera"].update(width=size, height=size)
-    doc["images"] = doc["images"][:lights]
+    doc["images"] = more_lights(doc["images"], lights)
     scene = folder / "scene.json"
     scene.write_text(json.dumps(doc))
     take = (np.arange(size) * gt.shape[0]) // size
