@@ -23,8 +23,8 @@ import numpy as np
 
 from . import _colour
 from ._errors import MaterialFileError, ParameterError
-from ._json import JSONProblem, read_json
-from ._material import FORMAT, OPENPBR_VERSION, SHADER_CATEGORY, Material, check_value, material_from_json
+from ._material import (FORMAT, OPENPBR_VERSION, SHADER_CATEGORY, Material, check_value, material_from_json,
+                        read_material_doc)
 from ._outputs import Outputs, fill_text
 from ._parameters import PARAMETERS
 
@@ -457,12 +457,7 @@ def _json_path(path: Path) -> Path:
 
 def _read_doc(path: Path) -> dict:
     """The decoded JSON object at ``path`` (strict JSON); MaterialFileError naming the file."""
-    try:
-        doc = read_json(path)
-    except JSONProblem as e:
-        raise MaterialFileError(f"{path}: {e}") from None
-    except OSError as e:
-        raise MaterialFileError(f"{path}: cannot read material file ({e.strerror or e})") from None
+    doc = read_material_doc(path)
     if not isinstance(doc, dict):
         raise MaterialFileError(f"{path}: a material file must hold a JSON object")
     return doc

@@ -222,14 +222,18 @@ def _mx_name(name: str) -> str:
 
 # ----------------------------------------------------------------------------- JSON
 
-def _read_json(path: Path) -> Material:
+def read_material_doc(path: Path) -> Any:
+    """The decoded JSON of a material file (strict JSON); MaterialFileError naming the file."""
     try:
-        doc = read_json(path)
+        return read_json(path)
     except JSONProblem as e:
         raise MaterialFileError(f"{path}: {e}") from None
     except OSError as e:
         raise MaterialFileError(f"{path}: cannot read material file ({e.strerror or e})") from None
-    return material_from_json(doc, source=str(path), name=path.stem)
+
+
+def _read_json(path: Path) -> Material:
+    return material_from_json(read_material_doc(path), source=str(path), name=path.stem)
 
 
 def material_from_json(doc: Any, source: str = "<material>", name: str = "material") -> Material:

@@ -258,13 +258,20 @@ class Partition(eqx.Module):
     def unpack(self, u) -> Dict[str, Any]:
         """All values: the free ones from ``u`` (jax arrays, colours of shape (3,)), the rest frozen."""
         out = dict(self.frozen)
-        i = 0
-        for n in self.free:
-            c = PARAMETERS[n].channels
-            x = to_constrained(n, u[i:i + c])
-            out[n] = x[0] if c == 1 else x
-            i += c
+        unpack_into(out, self.free, u)
         return out
+
+
+def unpack_into(out: Dict[str, Any], names: Sequence[str], u) -> int:
+    """Put the values of ``names`` (in order, a colour taking three entries) from the unconstrained vector ``u``
+    into ``out`` (scalars, colours of shape (3,)); returns the number of entries read."""
+    i = 0
+    for n in names:
+        c = PARAMETERS[n].channels
+        x = to_constrained(n, u[i:i + c])
+        out[n] = x[0] if c == 1 else x
+        i += c
+    return i
 
 
 def as_python(values: Mapping[str, Any]) -> Dict[str, Any]:

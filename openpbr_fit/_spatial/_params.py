@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._parameters import PARAMETERS
-from .._reparam import Partition, to_constrained, to_unconstrained, u_limits
+from .._reparam import Partition, to_constrained, to_unconstrained, u_limits, unpack_into
 from .._texels import MAX_SLOPE, normal_from_slopes, slopes_from_normal
 
 __all__ = ["TexelPartition"]
@@ -75,12 +75,7 @@ class TexelPartition(eqx.Module):
     def texel_values(self, p, q) -> Tuple[Dict[str, Any], Optional[Any]]:
         """One texel's values (every parameter) and unit normal (None: the geometric one) at p (P,), q (Q,)."""
         values = self.shared.unpack(q)
-        i = 0
-        for n in self.mapped:
-            c = PARAMETERS[n].channels
-            x = to_constrained(n, p[i:i + c])
-            values[n] = x[0] if c == 1 else x
-            i += c
+        i = unpack_into(values, self.mapped, p)
         normal = normal_from_slopes(p[i:i + 2]) if self.normals else None
         return values, normal
 
