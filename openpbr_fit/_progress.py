@@ -31,13 +31,13 @@ class Bar:
         if now - self._last < self.every and done < total:
             return
         self._last = now
-        elapsed = max(now - self._t0, 1e-9)
-        rate = done / elapsed
-        left = (total - done) / rate if rate > 0 else float("inf")
+        elapsed = now - self._t0
+        rate = done / elapsed if elapsed >= 0.5 else None  # (no rate from the first call's instant)
         share = done / total if total else 1.0
         filled = int(round(self.width * share))
-        text = (f"{stage} [{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} ({100 * share:3.0f} %) "
-                f"{rate:,.0f}/s" + (f", ~{left:.0f} s left" if done < total and left < 1e7 else ""))
+        text = f"{stage} [{'#' * filled}{'.' * (self.width - filled)}] {done}/{total} ({100 * share:3.0f} %)"
+        if rate:
+            text += f" {rate:,.0f}/s" + (f", ~{(total - done) / rate:.0f} s left" if done < total else "")
         if self.tty:
             self.stream.write("\r" + text + "\033[K")
             self._drawn = True

@@ -204,9 +204,14 @@ def test_progress_bar_counts_texels_and_their_rate():
 
     out = io.StringIO()
     bar = Bar(out, every=0.0)
+    bar.update("texels", 0, 1000)
+    bar._t0 -= 1.0  # (as if a second went by)
     bar.update("texels", 250, 1000)
     bar.update("texels", 1000, 1000)
     bar.close()
     lines = out.getvalue().splitlines()
-    assert len(lines) == 2 and "250/1000 ( 25 %)" in lines[0] and "left" in lines[0]
-    assert "1000/1000 (100 %)" in lines[1] and "left" not in lines[1] and "/s" in lines[1]
+    assert len(lines) == 3 and "0/1000 (  0 %)" in lines[0] and "/s" not in lines[0]  # (no rate from an instant)
+    assert "250/1000 ( 25 %)" in lines[1] and "left" in lines[1]
+    rate = float(lines[1].split(" %) ")[1].split("/s")[0].replace(",", ""))
+    assert 200 <= rate <= 250  # (250 texels in a little over a second)
+    assert "1000/1000 (100 %)" in lines[2] and "left" not in lines[2] and "/s" in lines[2]

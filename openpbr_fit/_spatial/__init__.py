@@ -155,9 +155,9 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
         candidates = [{"structure": k.label, "training_cost": c.cost, "heldout_cost": c.heldout_cost}
                       for k, c in seen.items()]
 
-        def bar(done, total):
+        def bar(done, total):  # (a texel's solve from each of its starts counts)
             if progress is not None:
-                progress("texels", done, total)
+                progress("texel solves", done, total)
 
         every_start = _starts(texels)
         if len(sub) == texels.count:

@@ -172,6 +172,8 @@ class SpatialSolver:
             active = np.flatnonzero(~conv)
             if progress is not None:
                 progress(n - len(active), n)
+        if progress is not None and len(active):
+            progress(n, n)  # (the rest stopped at the step limit)
         return p, cost, conv, steps
 
     def multistart(self, tiles: Tiles, starts: List[np.ndarray], q: np.ndarray,
