@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 from typing import Any, Dict, Optional
 
@@ -33,7 +34,8 @@ import numpy as np
 
 from . import _aot, _colour
 from ._bsdf import MASKINGS, evaluate_bsdf, evaluate_emission, masking_flag, structure_of
-from ._capture import CaptureDescription, compute_geometry, light_at, read_capture_description, rgb_to_acescg_matrix
+from ._capture import (CaptureDescription, MapsGeometry, compute_geometry, light_at, read_capture_description,
+                       rgb_to_acescg_matrix)
 from ._maps import MaterialMaps, load_material
 from ._material import Material
 from ._outputs import Outputs, fill_text
@@ -316,10 +318,25 @@ def write_capture(out, material, description, *, noise: float = 0.0, seed: int =
         mask = (hit.astype(np.uint8) * 255)[..., None]
         _write_image(tmp / "mask.png", mask, "png")
         doc["mask"] = "mask.png"
+        _copy_geometry_maps(desc, doc, tmp)
         fill_text(tmp / "capture.json", json.dumps(doc, indent=2) + "\n")
         _write_ground_truth(tmp, mat)
         outputs.commit()
     return Path(out)
+
+
+def _copy_geometry_maps(desc, doc: dict, folder: Path) -> None:
+    """A ``maps`` geometry's position, normal and tangent images copied into the capture folder (``geometry/``),
+    the description's paths pointing at the copies: the capture stands on its own."""
+    if not isinstance(desc.geometry, MapsGeometry):
+        return
+    for key in ("position", "normal", "tangent"):
+        src = getattr(desc.geometry, key)
+        if src is not None:
+            name = f"geometry/{key}{Path(src).suffix}"
+            (folder / "geometry").mkdir(exist_ok=True)
+            shutil.copyfile(src, folder / name)
+            doc["geometry"][key] = name
 
 
 def _write_ground_truth(folder: Path, material) -> None:

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import OpenImageIO as oiio
 import pytest
 
 import openpbr_fit as opf
@@ -73,7 +74,7 @@ def test_relief_maps_are_recovered_where_the_data_determine_them(relief):
         assert det.mean() > 0.9, f"{name}: only {det.mean():.1%} of texels determined"
         assert np.mean(errors(relief, gt, name)[det] <= 0.01) >= 0.99, name
     assert np.mean(errors(relief, gt, NORMAL_MAP) <= 1.0) >= 0.99
-    assert relief.metrics["relative_rmse"] < 0.01 and not relief.warnings
+    assert relief.metrics["relative_rmse"] < 0.01 and not relief.warnings and not relief.undetermined
     # the texels outside the window have no samples: uncovered, and filled with the covered texels' mean
     cov = relief.material.coverage
     assert cov.sum() == SIZE * SIZE
@@ -109,13 +110,22 @@ def test_search_finds_the_inlays_mixed_base_and_its_metalness_map():
     assert NORMAL_MAP not in result.material.maps
 
 
-def test_coated_base_colour_and_shared_coat():
+def test_coated_base_colour_and_shared_coat_and_the_hidden_roughness_undetermined():
     result = fit_window("sv_coated", 40, 40, "dielectric+coat")  # (its weight held at 1, FULL_LAYERS)
     gt = truth("sv_coated")
     assert np.mean(errors(result, gt, "base_color") <= 0.01) >= 0.99
     shared = result.material.material
     assert abs(shared["coat_roughness"] - 0.15) < 0.01 and abs(shared["coat_ior"] - 1.5) < 0.02
     assert shared["coat_weight"] == 1.0 and result.decisions["coat_ior"].decision == "shared"
+    # the coat and the base have one IOR: the base's highlight vanishes, and its roughness is no measurement at
+    # any texel; its map is dropped, and the shared value is reported undetermined, with a warning
+    rough = result.decisions["specular_roughness"]
+    assert rough.undetermined == 1.0 and rough.decision == "shared"
+    assert "specular_roughness" not in result.material.maps and "specular_roughness" in result.undetermined
+    assert any(w.startswith("specular_roughness:") for w in result.warnings)
+    assert set(result.undetermined) == {"specular_roughness"}  # (the coat's values and the colours are measured)
+    assert result.material.fit["undetermined"] == result.undetermined
+    assert result.shared_std_errors["coat_ior"] < 0.01
 
 
 def test_standard_errors_cover_the_truth_at_one_percent_noise():
@@ -147,20 +157,67 @@ def test_result_saves_a_maps_folder_that_loads_and_validates(relief, tmp_path):
     assert ok, message
 
 
-@pytest.fixture(scope="module")
-def small_capture(tmp_path_factory):
-    """A 32 x 32-pixel capture of a window of the relief's ground truth, under the relief's own lights."""
-    folder = tmp_path_factory.mktemp("small")
+def _window_scene() -> dict:
+    """The relief capture's description, its camera cut to the SIZE x SIZE centre window, without a mask."""
     doc = json.loads((DATA / "sv_relief" / "capture.json").read_text())
     scale = SIZE / doc["camera"]["width"]
     doc["camera"].update(width=SIZE, height=SIZE, ortho_height=doc["camera"]["ortho_height"] * scale)
     doc.pop("mask", None)
-    (folder / "scene.json").write_text(json.dumps(doc))
+    return doc
+
+
+def _window_truth() -> MaterialMaps:
     gt = truth("sv_relief")
     lo = (gt.shape[0] - SIZE) // 2
-    window_maps = {k: v[lo:lo + SIZE, lo:lo + SIZE] for k, v in gt.maps.items()}
-    opf.write_capture(folder / "capture", MaterialMaps(gt.material, window_maps), folder / "scene.json")
+    return MaterialMaps(gt.material, {k: v[lo:lo + SIZE, lo:lo + SIZE] for k, v in gt.maps.items()})
+
+
+@pytest.fixture(scope="module")
+def small_capture(tmp_path_factory):
+    """A 24 x 24-pixel capture of a window of the relief's ground truth, under the relief's own lights."""
+    folder = tmp_path_factory.mktemp("small")
+    (folder / "scene.json").write_text(json.dumps(_window_scene()))
+    opf.write_capture(folder / "capture", _window_truth(), folder / "scene.json")
     return folder / "capture"
+
+
+@pytest.fixture(scope="module")
+def maps_geometry_capture(tmp_path_factory):
+    """The same window with ``maps`` geometry: per-pixel positions, and the plane's normal and tangent at
+    every pixel (flat: the relief is in the material's normal map only)."""
+    from openpbr_fit._capture import compute_geometry, read_capture_description
+
+    folder = tmp_path_factory.mktemp("maps_geometry")
+    doc = _window_scene()
+    (folder / "plane.json").write_text(json.dumps(doc))
+    desc = read_capture_description(folder / "plane.json", check_images=False)
+    geom = compute_geometry(desc.camera, desc.geometry)
+    for key, a in (("position", geom.position), ("normal", geom.normal), ("tangent", geom.tangent)):
+        write_exr(folder / f"{key}.exr", np.asarray(a, dtype=np.float32).reshape(SIZE, SIZE, 3))
+    doc["geometry"] = {"type": "maps", "position": "position.exr", "normal": "normal.exr", "tangent": "tangent.exr"}
+    (folder / "scene.json").write_text(json.dumps(doc))
+    return opf.write_capture(folder / "capture", _window_truth(), folder / "scene.json")
+
+
+def write_exr(path: Path, a: np.ndarray) -> None:
+    out = oiio.ImageOutput.create(str(path))
+    assert out is not None and out.open(str(path), oiio.ImageSpec(a.shape[1], a.shape[0], a.shape[2], "float"))
+    assert out.write_image(np.ascontiguousarray(a))
+    out.close()
+
+
+def test_maps_geometry_normals_are_kept_unless_asked_and_refined_when_asked(maps_geometry_capture):
+    # the capture stands on its own: its geometry maps were copied in
+    assert (maps_geometry_capture / "geometry" / "normal.exr").is_file()
+    kept = opf.fit_maps(maps_geometry_capture, structure="dielectric")  # (maps geometry: its normals kept)
+    assert NORMAL_MAP not in kept.material.maps and NORMAL_MAP not in kept.decisions
+    refined = opf.fit_maps(maps_geometry_capture, structure="dielectric", normals=True)
+    gt = _window_truth()
+    assert np.mean(errors(refined, gt, NORMAL_MAP) <= 1.0) >= 0.99
+    det = determined(refined, "base_color", 0.005)
+    assert det.mean() > 0.9 and np.mean(errors(refined, gt, "base_color")[det] <= 0.01) >= 0.99
+    # the flat normals kept cannot place the relief's highlights
+    assert kept.metrics["relative_rmse"] > 10 * refined.metrics["relative_rmse"]
 
 
 def test_command_line_writes_a_maps_folder_and_keeps_it(small_capture, tmp_path):

@@ -22,7 +22,7 @@ from .._reparam import Partition
 from ._config import FitConfig, UncertaintyConfig
 from ._problem import dx_du
 
-__all__ = ["Curvature", "Uncertainty", "covariance", "unresolved_in_float32", "uncertainty"]
+__all__ = ["Curvature", "Uncertainty", "covariance", "parameter_width", "unresolved_in_float32", "uncertainty"]
 
 
 def covariance(jtj: np.ndarray, rcond: float, loading: float = 0.1) -> Tuple[np.ndarray, np.ndarray]:
@@ -41,7 +41,7 @@ def covariance(jtj: np.ndarray, rcond: float, loading: float = 0.1) -> Tuple[np.
     return inv / np.outer(d, d), unresolved
 
 
-def _width(name: str, values: Mapping[str, Any]) -> float:
+def parameter_width(name: str, values: Mapping[str, Any]) -> float:
     """The span the undetermined test measures a parameter against: its range, or its magnitude (at least 1)
     where the range is open above."""
     lo, hi = PARAMETERS[name].range
@@ -57,7 +57,8 @@ def _strong(partition: Partition, values: Mapping[str, Any], jtj_x: np.ndarray, 
     out, i = [], 0
     for name in partition.free:
         c = PARAMETERS[name].channels
-        out += [bool(np.any(col_norm[i:i + c] * 0.5 * _width(name, values) / math.sqrt(m) >= significance))] * c
+        reach = col_norm[i:i + c] * 0.5 * parameter_width(name, values) / math.sqrt(m)
+        out += [bool(np.any(reach >= significance))] * c
         i += c
     return np.array(out, dtype=bool)
 
@@ -182,7 +183,7 @@ def uncertainty(part: Partition, u, values: Mapping[str, Any], at_bound, c: Curv
     r_values = None  # residuals at the values, for the range scans (computed once, when first needed)
     for name in part.free:
         sl, weak = slices[name], not strong[slices[name].start]
-        width = _width(name, values)
+        width = parameter_width(name, values)
         # judged at no less than the significance level of residual: on noise-free data every parameter has a
         # tiny standard error, also one that moves the images by < 0.1 % over its range (the pooled form: the
         # test asks what residuals at that level would leave undetermined, while the sandwich's scale comes from

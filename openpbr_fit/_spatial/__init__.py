@@ -19,23 +19,27 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from .._capture import Samples, load_samples
+from .._fit._config import UncertaintyConfig
 from .._fit._starts import estimates
+from .._fit._uncertainty import parameter_width
 from .._maps import NORMAL_MAP, MaterialMaps
 from .._material import Material, check_value
 from .._parameters import PARAMETERS
 from .._reparam import as_python, to_constrained
-from ._candidate import DEFAULT_MAPS, CandidateFit, SpatialKey, TexelStarts, heldout_cost, solve_candidate
+from ._candidate import (DEFAULT_MAPS, CandidateFit, SpatialKey, TexelStarts, heldout_cost, shared_free,
+                         solve_candidate, solve_split)
+from ._determined import Undetermined, shared_inverse, undetermined
 from ._layout import Texels, texels_of
 from ._search import SEARCH_LAYERS, SpatialSearch
 from ._select import Evidence, MapTest, noise_variance, score, wald
-from ._solver import SpatialSolver
+from ._solver import Normal, SpatialSolver
 from ._starts import highlight_normals, photometric_stereo
 
 __all__ = ["fit_maps", "MapsResult", "MapsConfig", "SpatialKey", "SpatialSearch", "SpatialSolver", "MapTest",
@@ -61,6 +65,8 @@ class MapsConfig:
     """Shared steps over every texel after the subset's fit (see :func:`fit_maps`)."""
     misfit: float = 0.02
     """A relative RMSE above this, over every sample, is warned of."""
+    uncertainty: UncertaintyConfig = field(default_factory=UncertaintyConfig)
+    """The shared values' covariance: the homogeneous fit's cut of the directions the data do not resolve."""
     seed: int = 1
 
 
@@ -80,12 +86,14 @@ class MapsResult:
     texels: int
     converged: float
     """The share of texels whose own solve converged."""
+    shared_std_errors: Dict[str, Any]
+    """Each shared free parameter's standard error (its maps' are ``material.std_errors``)."""
+    undetermined: Dict[str, str]
+    """The parameters the data leave undetermined (a map's: at how many texels), with why (:mod:`._determined`)."""
 
     def fit_section(self) -> Dict[str, Any]:
-        return {"kind": "maps", "structure": self.structure, "texels": self.texels,
-                "converged_share": self.converged, "metrics": self.metrics,
-                "decisions": {k: e.as_dict() for k, e in self.decisions.items()},
-                "candidates": self.candidates, "warnings": list(self.warnings), "wall_time": self.wall_time}
+        """The fit's record, as written into the material JSON."""
+        return dict(self.material.fit)
 
     def save(self, outdir, *, overwrite: bool = False):
         """The maps folder (:meth:`MaterialMaps.save`) with this fit's section."""
@@ -168,29 +176,30 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
             every = replace(cfg.solver, outer_steps=cfg.final_shared_steps, restarts=0)
             final = solve_candidate(key, texels, every_start, est, every, normals, jdt, masking, fixed,
                                     progress=bar, shared_start=first.solution.q)
-        final, decisions = _decide(final, texels, every_start, est, cfg, normals, jdt, masking, fixed, bar, say)
-        maps, std, values, sigma2, m = _maps_of(final, texels, cfg)
-    cost = final.cost
-    rmse = float(np.sqrt(2.0 * cost / max(m, 1)))
-    warnings = []
+        precision = "float64" if dtype == "float64" else "float32"
+        final, decisions, found = _decide(final, texels, every_start, est, cfg, normals, precision, masking, fixed,
+                                          bar, say)
+        maps, std, values = _maps_of(final, found)
+    rmse = float(np.sqrt(2.0 * final.cost / max(found.m, 1)))
+    warnings = _undetermined_warnings(found, final.partition)
     if rmse > cfg.misfit:
         warnings.append(f"the maps do not reproduce the capture: relative RMSE {rmse:.3g} over every sample "
                         f"(> {cfg.misfit:g}); a layer or an effect the structure {key.label} lacks, or a capture "
                         f"the measurement model does not describe")
-    unconverged = 1.0 - float(final.solution.converged.mean())
     coverage = np.zeros(texels.shape[0] * texels.shape[1], dtype=bool)
     coverage[texels.index] = True
-    result = MapsResult(
-        material=None, structure=key.label, decisions=decisions, candidates=candidates,
-        metrics={"relative_rmse": rmse, "sigma": float(np.sqrt(sigma2)), "cost": cost,
-                 "shared_steps": final.solution.outer, "texel_steps": final.solution.steps},
-        warnings=warnings, wall_time=0.0, texels=texels.count, converged=1.0 - unconverged)
-    result.wall_time = time.perf_counter() - t0
+    fit = {"kind": "maps", "structure": key.label, "texels": texels.count,
+           "converged_share": float(final.solution.converged.mean()),
+           "metrics": {"relative_rmse": rmse, "sigma": float(np.sqrt(found.sigma2)), "cost": final.cost,
+                       "shared_steps": final.solution.outer, "texel_steps": final.solution.steps},
+           "decisions": {k: e.as_dict() for k, e in decisions.items()},
+           "shared_std_errors": dict(found.test.shared_std), "undetermined": _undetermined_of(found),
+           "candidates": candidates, "warnings": warnings, "wall_time": time.perf_counter() - t0}
     material = Material(values, name=_name_of(samples))
-    material.fit = result.fit_section()
-    result.material = MaterialMaps(material, maps, coverage=coverage.reshape(texels.shape), std_errors=std,
-                                   fit=material.fit)
-    return result
+    material.fit = fit
+    return MapsResult(MaterialMaps(material, maps, coverage=coverage.reshape(texels.shape), std_errors=std, fit=fit),
+                      key.label, decisions, candidates, fit["metrics"], warnings, fit["wall_time"], texels.count,
+                      fit["converged_share"], found.test.shared_std, _undetermined_of(found))
 
 
 def _name_of(samples: Samples) -> str:
@@ -208,18 +217,45 @@ def _has_normal_maps(samples: Samples) -> bool:
     return isinstance(read_capture_description(samples.meta.path, check_images=False).geometry, MapsGeometry)
 
 
-def _sigma2(fit: CandidateFit, texels: Texels, cfg: MapsConfig) -> Tuple[float, int]:
-    """The residuals' variance (:func:`._select.noise_variance`) and the number of residuals."""
+class _Found(NamedTuple):
+    """What a fit's standard errors and tests are computed from: its bordered normal equations (over every
+    texel, once), σ² and the number of residuals, each mapped parameter's variance per texel in its own units
+    (T, C) (the normal's: its angle's, in rad², (T, 1)), and the undetermined test (:mod:`._determined`)."""
+
+    eq: Normal
+    sigma2: float
+    m: int
+    variance: Dict[str, np.ndarray]
+    test: Undetermined
+
+
+def _found(fit: CandidateFit, texels: Texels, cfg: MapsConfig, precision: str) -> _Found:
     m = int(np.sum(texels.arrays["weight"] > 0))
-    k = m / max(texels.count, 1) - fit.partition.p_size
-    return noise_variance(fit.solution.cost, k, cfg.significance ** 2), m
+    sigma2 = noise_variance(fit.solution.cost, m / max(texels.count, 1) - fit.partition.p_size, cfg.significance ** 2)
+    eq = cfg.solver.bordered(fit.tiles, fit.solution.p, fit.solution.q)
+    inverse, unresolved = shared_inverse(eq.schur, cfg.uncertainty.rcond(precision), cfg.uncertainty.loading)
+    cov = eq.block_inverse + np.einsum("tpq,qr,tsr->tps", eq.sensitivity, inverse, eq.sensitivity)
+    var_u = sigma2 * np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0)
+    variance = {}
+    for n, sl in _columns(fit.partition.mapped).items():
+        u = fit.solution.p[:, sl]
+        dxdu = np.asarray(jax.jvp(lambda a: to_constrained(n, a), (jnp.asarray(u),), (jnp.ones_like(u),))[1])
+        variance[n] = var_u[:, sl] * dxdu ** 2
+    if fit.partition.normals:
+        sl = slice(fit.partition.p_size - 2, fit.partition.p_size)
+        slopes = fit.solution.p[:, sl]
+        variance[NORMAL_MAP] = (var_u[:, sl].sum(1) / (1.0 + np.sum(slopes ** 2, axis=1)) ** 2)[:, None]
+    test = undetermined(fit.tiles, fit.solution.p, fit.solution.q, inverse, unresolved, variance, sigma2,
+                        cfg.significance)
+    return _Found(eq, sigma2, m, variance, test)
 
 
-def _decide(fit: CandidateFit, texels: Texels, starts: TexelStarts, est, cfg: MapsConfig, normals: bool, jdt,
-            masking: str, fixed, bar, say) -> Tuple[CandidateFit, Dict[str, Evidence]]:
+def _decide(fit: CandidateFit, texels: Texels, starts: TexelStarts, est, cfg: MapsConfig, normals: bool,
+            precision: str, masking: str, fixed, bar, say) -> Tuple[CandidateFit, Dict[str, Evidence], _Found]:
     """The tests of :mod:`._select` on the fit: a default map that the data do not need is shared again, a
     shared parameter that the data demand becomes a map; solved again where either changed."""
-    decisions = _tests(fit, texels, cfg)
+    found = _found(fit, texels, cfg, precision)
+    decisions = _tests(fit, found, cfg)
     for n, e in decisions.items():
         say(f"  {n:28s} {e.test:5s} significant in {100 * e.share:6.2f} % of texels, gain {e.gain:.3g} of "
             f"{e.total:.3g}: {e.decision}")
@@ -230,42 +266,32 @@ def _decide(fit: CandidateFit, texels: Texels, starts: TexelStarts, est, cfg: Ma
     if drop or add or flat:
         say(f"maps: sharing {', '.join(drop + ((NORMAL_MAP,) if flat else ())) or '-'}; mapping "
             f"{', '.join(add) or '-'}; solving again")
-        mean = {n: _mean_value(fit, n) for n in drop}
-        fit = _shared_again(fit, drop, mean, add, texels, starts, est, cfg, normals and not flat, jdt, masking,
-                            fixed, bar)
-    return fit, decisions
+        mean = {n: _mean_value(fit, n, found.test.texels.get(n)) for n in drop}
+        fit = _shared_again(fit, drop, mean, add, starts, cfg, normals and not flat, masking, fixed, bar)
+        found = _found(fit, texels, cfg, precision)
+    return fit, decisions, found
 
 
-def _mean_value(fit: CandidateFit, name: str):
+def _mean_value(fit: CandidateFit, name: str, undetermined_at: Optional[np.ndarray]):
+    """A map's mean over the texels that determine it (the specification's default where none does)."""
     values, _ = fit.partition.mapped_values(fit.solution.p)
-    return np.mean(values[name], axis=0)
+    keep = ~undetermined_at if undetermined_at is not None else np.ones(len(values[name]), dtype=bool)
+    return np.mean(values[name][keep], axis=0) if keep.any() else np.asarray(PARAMETERS[name].default, dtype=float)
 
 
-def _shared_again(fit, drop, mean, add, texels, starts, est, cfg, normals, jdt, masking, fixed, bar):
+def _shared_again(fit, drop, mean, add, starts, cfg, normals, masking, fixed, bar):
     """The fit with the maps ``drop`` shared (started at their texels' mean) and ``add`` mapped (started at their
     shared value), from the fit's shared values; a few shared steps over every texel, as the final fit."""
-    from ._candidate import shared_free, texel_starts
-    from .._fit._starts import started
-    from .._bsdf import structure_of
-    from ._params import TexelPartition
-    from ._solver import Tiles
-
     values = {**fit.values, **as_python(fit.partition.shared.unpack(jnp.asarray(fit.solution.q)))}
     values.update({n: (tuple(float(c) for c in v) if np.ndim(v) else float(v)) for n, v in mean.items()})
     mapped = tuple(n for n in fit.partition.mapped if n not in drop) + tuple(add)
     free = tuple(sorted(set(shared_free(values, fit.key, mapped, tuple(fixed))) | set(drop),
                         key=list(PARAMETERS).index))
-    partition = TexelPartition.create(started(values, free), mapped, free, normals)
-    structure = structure_of(started(values, free)).with_masking(masking)
-    tiles = Tiles(texels, partition, structure, cfg.solver.tile, jdt)
-    q0 = np.asarray(partition.shared.pack(started(values, free)), dtype=float)
-    box = tuple(np.asarray(b, dtype=float) for b in partition.shared.box())
     every = replace(cfg.solver, outer_steps=cfg.final_shared_steps, restarts=0)
-    sol = every.solve(tiles, texel_starts(partition, fit.key, starts, started(values, free)), q0, box, bar)
-    return CandidateFit(fit.key, partition, structure, values, sol, tiles)
+    return solve_split(fit, values, mapped, free, starts, every, normals, masking, bar)
 
 
-def _columns(partition, names) -> Dict[str, slice]:
+def _columns(names) -> Dict[str, slice]:
     out, i = {}, 0
     for n in names:
         c = PARAMETERS[n].channels
@@ -274,36 +300,34 @@ def _columns(partition, names) -> Dict[str, slice]:
     return out
 
 
-def _tests(fit: CandidateFit, texels: Texels, cfg: MapsConfig) -> Dict[str, Evidence]:
-    """Every free parameter's test at the fit (see :mod:`._select`)."""
-    sigma2, _ = _sigma2(fit, texels, cfg)
-    eq = cfg.solver.bordered(fit.tiles, fit.solution.p, fit.solution.q)
+def _tests(fit: CandidateFit, found: _Found, cfg: MapsConfig) -> Dict[str, Evidence]:
+    """Every free parameter's test at the fit (see :mod:`._select`); a map's over the texels that determine it."""
+    sigma2, eq = found.sigma2, found.eq
     gq, cq = eq.shared_gradient, eq.shared_curvature
     total = fit.cost
     var = np.diagonal(eq.block_inverse, axis1=1, axis2=2)
     out: Dict[str, Evidence] = {}
     p = fit.solution.p
-    for n, sl in _columns(fit.partition, fit.partition.mapped).items():
+    for n, sl in _columns(fit.partition.mapped).items():
         if n != "base_metalness":  # (the base's choice: decided by the search)
-            out[n] = cfg.test.decide("wald", wald(p[:, sl], var[:, sl], sigma2), sl.stop - sl.start, sigma2, total)
+            und = found.test.texels[n]
+            e = cfg.test.decide("wald", wald(p[~und, sl], var[~und, sl], sigma2), sl.stop - sl.start, sigma2, total)
+            out[n] = replace(e, undetermined=float(und.mean()))
     if fit.partition.normals:
         sl = slice(fit.partition.p_size - 2, fit.partition.p_size)
         out[NORMAL_MAP] = cfg.test.decide("wald", wald(p[:, sl], var[:, sl], sigma2, centre=np.zeros(2)), 2,
                                           sigma2, total)
-    for n, sl in _columns(fit.partition, fit.partition.shared.free).items():
+    for n, sl in _columns(fit.partition.shared.free).items():
         out[n] = cfg.test.decide("score", score(gq[:, sl], cq[:, sl], sigma2), sl.stop - sl.start, sigma2, total)
     return out
 
 
-def _maps_of(fit: CandidateFit, texels: Texels, cfg: MapsConfig):
-    """(maps, standard-error maps, every parameter's shared value (a mapped one: its mean over the texels), σ²,
-    the number of residuals) of a fit; texels without samples take the mean of the others (the geometric
-    normal for the normal map)."""
-    sigma2, m = _sigma2(fit, texels, cfg)
-    eq = cfg.solver.bordered(fit.tiles, fit.solution.p, fit.solution.q)
-    sens, s = eq.sensitivity, eq.schur
-    cov = eq.block_inverse + (np.einsum("tpq,qr,tsr->tps", sens, np.linalg.pinv(s), sens) if s.size else 0.0)
-    var_u = sigma2 * np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0)
+def _maps_of(fit: CandidateFit, found: _Found):
+    """(maps, standard-error maps, every parameter's shared value (a mapped one: its mean over the texels)) of a
+    fit.  A texel where the data do not determine a map's value holds the mean of the texels that do (the
+    specification's default where none does) and a standard error of the parameter's range's width; texels
+    without samples take the mean of the others (the geometric normal for the normal map)."""
+    texels = fit.tiles.texels
     mapped, normal = fit.partition.mapped_values(fit.solution.p)
     values = as_python(fit.partition.shared.unpack(jnp.asarray(fit.solution.q)))
     h, w = texels.shape
@@ -315,20 +339,43 @@ def _maps_of(fit: CandidateFit, texels: Texels, cfg: MapsConfig):
         full[texels.index] = x
         return full.reshape((h, w) + x.shape[1:])
 
-    for n, sl in _columns(fit.partition, fit.partition.mapped).items():
-        x = mapped[n]
-        u = fit.solution.p[:, sl]
-        dxdu = np.asarray(jax.jvp(lambda a: to_constrained(n, a), (jnp.asarray(u),), (jnp.ones_like(u),))[1])
-        sd = np.sqrt(var_u[:, sl]) * np.abs(dxdu)
+    for n in fit.partition.mapped:
+        x, und = mapped[n].copy(), found.test.texels[n]
+        sd = np.sqrt(found.variance[n]).reshape(x.shape)
+        if und.any():
+            x[und] = _mean_value(fit, n, und)
+            sd[und] = parameter_width(n, values)
         mean = np.mean(x, axis=0)
         maps[n] = image(x, mean)
-        std[n] = image(sd[:, 0] if x.ndim == 1 else sd, 0.0)
+        std[n] = image(sd, 0.0)
         values[n] = tuple(float(c) for c in mean) if x.ndim > 1 else float(mean)
     if normal is not None:
-        sl = slice(fit.partition.p_size - 2, fit.partition.p_size)
-        slopes = fit.solution.p[:, sl]
-        angle = np.degrees(np.sqrt(var_u[:, sl].sum(1)) / (1.0 + np.sum(slopes ** 2, axis=1)))
         maps[NORMAL_MAP] = image(normal, np.array([0.0, 0.0, 1.0]))
-        std[NORMAL_MAP] = image(angle, 0.0)
+        std[NORMAL_MAP] = image(np.degrees(np.sqrt(found.variance[NORMAL_MAP][:, 0])), 0.0)
     values = {k: check_value(k, v) for k, v in values.items()}
-    return maps, std, values, sigma2, m
+    return maps, std, values
+
+
+def _undetermined_of(found: _Found) -> Dict[str, str]:
+    """Every parameter the data leave undetermined (a map's: at how many of its texels), with why."""
+    out = {n: f"at {100 * float(u.mean()):.1f} % of the texels, whose whole range changes no sample by 0.1 % (or "
+              f"whose standard error at a residual of 0.1 % spans half its range)"
+           for n, u in found.test.texels.items() if u.any()}
+    out.update(found.test.shared)
+    return out
+
+
+def _undetermined_warnings(found: _Found, partition) -> List[str]:
+    """A warning for each shared value the data do not determine and each map they do not determine at 1 % of
+    its texels or more."""
+    out = [f"{n}: {why}; its value is the solve's, not a measurement"
+           for n, why in found.test.shared.items()]
+    for n, u in found.test.texels.items():
+        if u.mean() >= 0.01:
+            filled = ("the mean of the texels that determine it" if not u.all() else
+                      f"the specification's default {PARAMETERS[n].default}")
+            out.append(f"{n}: the data do not determine it at {100 * float(u.mean()):.1f} % of the texels; those "
+                       f"texels hold {filled}, and their standard error is its range's width")
+    return out
+
+

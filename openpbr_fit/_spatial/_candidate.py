@@ -26,7 +26,7 @@ from ._layout import Texels
 from ._params import TexelPartition
 from ._solver import SpatialSolution, SpatialSolver, Tiles
 
-__all__ = ["DEFAULT_MAPS", "SpatialKey", "TexelStarts", "CandidateFit", "shared_free", "solve_candidate"]
+__all__ = ["DEFAULT_MAPS", "SpatialKey", "TexelStarts", "CandidateFit", "shared_free", "solve_candidate", "solve_split"]
 
 DEFAULT_MAPS = ("base_color", "specular_roughness")
 """Mapped in every structure (besides the normal and a mixed base's metalness); the tests of :mod:`._select`
@@ -182,10 +182,7 @@ def solve_candidate(key: SpatialKey, texels: Texels, starts: TexelStarts, est: E
     values = base_values(key, {**defaults(), **fixed}, est, tuple(fixed))
     mapped = DEFAULT_MAPS + (("base_metalness",) if key.base == "mixed" else ()) + tuple(extra_maps)
     free = shared_free(values, key, mapped, tuple(fixed))
-    partition = TexelPartition.create(started(values, free), mapped, free, normals)
-    structure = structure_of(started(values, free)).with_masking(masking)
-    tiles = Tiles(texels, partition, structure, solver.tile, dtype)
-    begin = started(values, free)
+    partition, structure, tiles, begin = _set_up(values, mapped, free, texels, solver, normals, dtype, masking)
     texel_start = texel_starts(partition, key, starts, begin)
     if shared_start is not None:
         q0 = np.asarray(shared_start, dtype=float)
@@ -194,6 +191,27 @@ def solve_candidate(key: SpatialKey, texels: Texels, starts: TexelStarts, est: E
     box = tuple(np.asarray(b, dtype=float) for b in partition.shared.box())
     sol = solver.solve(tiles, texel_start, q0, box, progress)
     return CandidateFit(key, partition, structure, values, sol, tiles)
+
+
+def solve_split(fit: CandidateFit, values: Mapping[str, Any], mapped: Sequence[str], free: Sequence[str],
+                starts: TexelStarts, solver: SpatialSolver, normals: bool, masking: str,
+                progress=None) -> CandidateFit:
+    """``fit``'s structure over its texels with another split (the ``mapped`` parameters, the shared ``free``
+    ones, ``normals`` fitted or not), from the shared ``values`` (every parameter)."""
+    partition, structure, tiles, begin = _set_up(values, mapped, free, fit.tiles.texels, solver, normals,
+                                                 fit.tiles.dtype, masking)
+    q0 = np.asarray(partition.shared.pack(begin), dtype=float)
+    box = tuple(np.asarray(b, dtype=float) for b in partition.shared.box())
+    sol = solver.solve(tiles, texel_starts(partition, fit.key, starts, begin), q0, box, progress)
+    return CandidateFit(fit.key, partition, structure, dict(values), sol, tiles)
+
+
+def _set_up(values, mapped, free, texels: Texels, solver: SpatialSolver, normals: bool, dtype, masking: str):
+    """(partition, structure, tiles, the start values with ``free`` switched on) of a split."""
+    begin = started(values, free)
+    partition = TexelPartition.create(begin, mapped, free, normals)
+    structure = structure_of(begin).with_masking(masking)
+    return partition, structure, Tiles(texels, partition, structure, solver.tile, dtype), begin
 
 
 def _best_on_grid(key: SpatialKey, partition: TexelPartition, values: Mapping[str, Any], free: Sequence[str],

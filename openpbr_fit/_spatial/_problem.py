@@ -11,7 +11,9 @@ The kernels here work on a tile of texels of one shape:
 * :func:`bordered_terms`: each texel's share of the Schur complement of the texel blocks,
   S = Σ (B_tᵀB_t - B_tᵀA_t (A_tᵀA_t)⁻¹ A_tᵀB_t) and b = Σ (B_tᵀr_t - B_tᵀA_t (A_tᵀA_t)⁻¹ A_tᵀr_t), and the
   texels' sensitivities dp_t/dq = -(A_tᵀA_t)⁻¹ A_tᵀB_t;
-* :func:`texel_costs`: ½‖r_t‖² of every texel (the steps' executable, with no step).
+* :func:`texel_costs`: ½‖r_t‖² of every texel (the steps' executable, with no step);
+* :func:`range_changes`: each texel's largest change of a residual when a parameter is moved across its range
+  (the undetermined test, :mod:`._determined`).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from .._bsdf import Structure
 from .._texels import texel_prediction
 from ._params import TexelPartition
 
-__all__ = ["TexelProblem", "TexelSteps", "Bordered", "texel_steps", "bordered_terms", "texel_costs", "JITTER"]
+__all__ = ["TexelProblem", "TexelSteps", "Bordered", "texel_steps", "bordered_terms", "texel_costs", "range_changes", "JITTER"]
 
 JITTER = 1e-9
 """Added to the diagonal of every texel block (relative to its trace) so that an undetermined direction (a
@@ -173,3 +175,23 @@ def texel_costs(problem: TexelProblem, p, q, rtol: float):
     """½‖r_t‖² of every texel of the tile (B,): :func:`texel_steps` with no step (its executable)."""
     zero = jnp.zeros(p.shape[0], p.dtype)
     return texel_steps(problem, p, q, zero, jnp.zeros(p.shape[0], bool), jnp.asarray(0, jnp.int32), rtol).cost
+
+
+@cached_jit
+def range_changes(problem: TexelProblem, p, q, probes, masks):
+    """Each texel's largest change of any of its residuals (B, J) when the entries ``masks[j]`` (J, P + Q) of
+    its unknowns (p_t, q) are set to ``probes[j, k]`` (J, K, P + Q), the largest over the K probes."""
+    rows = jnp.arange(p.shape[0])
+    n_p = p.shape[1]
+
+    def texel(pt, t):
+        x = jnp.concatenate([pt, q])
+        r0 = problem.residual(pt, q, t)
+
+        def change(probe, mask):
+            y = jnp.where(mask, probe, x)
+            return jnp.max(jnp.abs(problem.residual(y[:n_p], y[n_p:], t) - r0))
+
+        return jax.vmap(lambda pr, m: jnp.max(jax.vmap(change, in_axes=(0, None))(pr, m)))(probes, masks)
+
+    return jax.vmap(texel)(p, rows)

@@ -14,7 +14,9 @@ follows a χ² law with one degree of freedom per channel where the parameter do
 A parameter is a map where at least ``min_share`` of the texels have a statistic above the χ² law's
 ``1 - 1e-3`` quantile (0.1 % would by chance) and the cost those texels stand for (σ² w_t / 2 or σ² u_t / 2, what
 the map gains them to first order) is at least ``min_gain`` of the total cost.  A sum over every texel would let
-the few texels in a poor minimum, whose gradients are large in every parameter, make each parameter a map.
+the few texels in a poor minimum, whose gradients are large in every parameter, make each parameter a map.  A map's
+test counts only the texels whose value the data determine (:mod:`._determined`): a base's roughness under a coat
+of the same IOR takes any value at every texel, and its scatter is no pattern.
 """
 
 from __future__ import annotations
@@ -34,8 +36,8 @@ CHI2_999 = {1: 10.828, 2: 13.816, 3: 16.266}
 @dataclass(frozen=True)
 class Evidence:
     """One parameter's test: its name, the share of texels whose statistic exceeds the quantile (and the share
-    the decision needs), the cost those texels stand for and the total cost, and the decision (``"map"`` or
-    ``"shared"``)."""
+    the decision needs), the cost those texels stand for and the total cost, the decision (``"map"`` or
+    ``"shared"``), and a map's share of texels left out as undetermined."""
 
     test: str
     share: float
@@ -43,10 +45,12 @@ class Evidence:
     gain: float
     total: float
     decision: str
+    undetermined: float = 0.0
 
     def as_dict(self) -> Dict[str, object]:
         return {"test": self.test, "share_significant": self.share, "min_share": self.min_share, "gain": self.gain,
-                "total_cost": self.total, "decision": self.decision}
+                "total_cost": self.total, "decision": self.decision,
+                "undetermined_share": self.undetermined}
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,8 @@ def noise_variance(costs: np.ndarray, residuals_per_texel: float, floor: float) 
 def wald(x: np.ndarray, variance: np.ndarray, sigma2: float, centre: Optional[np.ndarray] = None) -> np.ndarray:
     """Each texel's (x_t - x̄)² / (σ² v_t), summed over its channels (x, variance (T,) or (T, C)); ``centre``:
     the shared alternative (default: the precision-weighted mean)."""
+    if not len(x):
+        return np.zeros(0)
     x = x.reshape(len(x), -1)
     v = np.maximum(variance.reshape(len(x), -1), 1e-300)
     if centre is None:

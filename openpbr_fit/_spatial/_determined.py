@@ -1,0 +1,137 @@
+"""Which values the data leave undetermined: texel by texel for the maps, over the whole sample for the shared
+values.
+
+The homogeneous fit's test (:mod:`openpbr_fit._fit._uncertainty`), per texel:
+
+* a mapped parameter is undetermined at a texel where setting it to each end and the middle of its box (all of a
+  colour's channels at once) changes none of the texel's residuals by ``significance`` (0.1 %), or where its
+  standard error at a residual of ``significance`` spans half its range: a base's roughness under a coat of the
+  same IOR, whose highlight vanishes, or a roughness whose highlight falls where no light is;
+* a shared parameter is undetermined where the same scan changes no residual of any texel by ``significance``,
+  where its standard error at that residual level spans half its range, or where it loads on a direction of the
+  Schur complement S that the data do not resolve (its variance from the resolved directions alone would be far
+  too small: the pseudo-inverse drops what is not determined).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Dict, List, NamedTuple, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._aot import device_array
+from .._fit._uncertainty import covariance, parameter_width
+from .._parameters import PARAMETERS
+from .._reparam import to_constrained, to_unconstrained, u_limits
+from ._params import TexelPartition
+from ._problem import range_changes
+
+__all__ = ["Undetermined", "undetermined", "shared_inverse", "range_scan", "probes_of"]
+
+
+class Undetermined(NamedTuple):
+    """The undetermined test's outcome at a fit."""
+
+    texels: Dict[str, np.ndarray]
+    """Mapped parameter -> bool (T,): the texels where the data do not determine it."""
+    shared: Dict[str, str]
+    """Shared free parameter -> why the data do not determine it."""
+    shared_std: Dict[str, object]
+    """Shared free parameter -> its standard error (a float, or three for a colour)."""
+
+
+def probes_of(partition: TexelPartition, q: np.ndarray) -> Tuple[List[str], np.ndarray, np.ndarray]:
+    """(the names scanned, probes (J, 3, P + Q), masks (J, P + Q)): each mapped parameter (but the normal) and
+    each shared free parameter set to the bottom, middle and top of its box."""
+    n_p, n_q = partition.p_size, partition.q_size
+    names, probes, masks = [], [], []
+
+    def add(name: str, start: int):
+        c = PARAMETERS[name].channels
+        lo, hi = u_limits(name)
+        mid = float(to_unconstrained(name, 0.5 * (float(to_constrained(name, lo)) + float(to_constrained(name, hi)))))
+        mask = np.zeros(n_p + n_q, dtype=bool)
+        mask[start:start + c] = True
+        rows = np.zeros((3, n_p + n_q))
+        rows[:, start:start + c] = np.array([lo, mid, hi])[:, None]
+        names.append(name)
+        probes.append(rows)
+        masks.append(mask)
+
+    i = 0
+    for n in partition.mapped:
+        add(n, i)
+        i += PARAMETERS[n].channels
+    i = n_p
+    for n in partition.shared.free:
+        add(n, i)
+        i += PARAMETERS[n].channels
+    if not names:
+        return names, np.zeros((0, 3, n_p + n_q)), np.zeros((0, n_p + n_q), dtype=bool)
+    return names, np.stack(probes), np.stack(masks)
+
+
+def range_scan(tiles, p: np.ndarray, q: np.ndarray, probes: np.ndarray, masks: np.ndarray) -> np.ndarray:
+    """Each texel's largest change of a residual under each probe set (T, J) (:func:`._problem.range_changes`
+    over every tile)."""
+    n = len(p)
+    out = np.zeros((n, len(probes)))
+    if not len(probes):
+        return out
+    qd = device_array(q, tiles.dtype)
+    pr, mk = device_array(probes, tiles.dtype), jnp.asarray(masks)
+    for rows in tiles.cut(np.arange(n)):
+        o = range_changes(tiles.problem(rows), device_array(tiles.pad(p[rows], n), tiles.dtype), qd, pr, mk)
+        out[rows] = np.asarray(o, dtype=float)[:len(rows)]
+    return out
+
+
+def shared_inverse(schur: np.ndarray, rcond: float, loading: float) -> Tuple[np.ndarray, np.ndarray]:
+    """(S⁻¹ over the directions the data resolve, which shared entries load on a direction they do not): the
+    homogeneous fit's :func:`~openpbr_fit._fit._uncertainty.covariance` of S."""
+    if not schur.size:
+        return np.zeros_like(schur), np.zeros(len(schur), dtype=bool)
+    return covariance(schur, rcond, loading)
+
+
+def undetermined(tiles, p: np.ndarray, q: np.ndarray, inverse: np.ndarray, unresolved: np.ndarray,
+                 texel_variance: Dict[str, np.ndarray], sigma2: float, significance: float) -> Undetermined:
+    """The test (see the module) at (p, q): ``texel_variance`` holds each mapped parameter's variance per
+    texel and channel, in its own units, at σ² = ``sigma2``; ``inverse`` and ``unresolved``: :func:`shared_inverse`
+    of S at (p, q)."""
+    partition: TexelPartition = tiles.partition
+    names, probes, masks = probes_of(partition, q)
+    flat = range_scan(tiles, p, q, probes, masks) < significance
+    level = max(sigma2, significance ** 2) / sigma2
+    values = jax.tree_util.tree_map(np.asarray, partition.shared.unpack(jnp.asarray(q)))
+    texels = {}
+    for j, n in enumerate(partition.mapped):
+        sd = np.sqrt(level * texel_variance[n]).reshape(len(p), -1)
+        texels[n] = flat[:, j] | np.any(sd > 0.5 * parameter_width(n, values), axis=1)
+    shared, shared_std = {}, {}
+    if partition.q_size:
+        dxdu = np.asarray(jax.jvp(lambda u: jnp.concatenate([jnp.ravel(jnp.asarray(v)) for v in
+                                                               _free_values(partition, u)]),
+                                  (jnp.asarray(q),), (jnp.ones_like(jnp.asarray(q)),))[1], dtype=float)
+        sd = np.sqrt(sigma2 * np.clip(np.diag(inverse), 0.0, None)) * np.abs(dxdu)
+        i = 0
+        for j, n in enumerate(partition.shared.free):
+            c = PARAMETERS[n].channels
+            sl = slice(i, i + c)
+            i += c
+            shared_std[n] = float(sd[sl][0]) if c == 1 else tuple(float(x) for x in sd[sl])
+            wide = np.any(sd[sl] * math.sqrt(level) > 0.5 * parameter_width(n, values))
+            if unresolved[sl].any():
+                shared[n] = "it trades off against other shared values in a combination that the data do not resolve"
+            elif bool(np.all(flat[:, len(partition.mapped) + j])) or wide:
+                shared[n] = ("the data barely constrain it (its standard error at a residual of 0.1 % spans half "
+                             "its range, or its whole range changes no sample by 0.1 %)")
+    return Undetermined(texels, shared, shared_std)
+
+
+def _free_values(partition: TexelPartition, u):
+    values = partition.shared.unpack(u)
+    return [values[n] for n in partition.shared.free]
