@@ -33,6 +33,7 @@ SECTIONS: Dict[str, str] = {
     "scaling": "performance.md",
     "svbrdf-scaling": "maps.md",
     "svbrdf-alternatives": "maps.md",
+    "svbrdf-smoothing": "maps.md",
 }
 
 

@@ -39,11 +39,14 @@ sys.path.insert(0, str(ROOT / "experiments"))
 SECTION = "svbrdf-scaling"
 FULL = [("sv_relief", "dielectric", 64, 16, True), ("sv_relief", "dielectric", 128, 8, False),
         ("sv_relief", "dielectric", 128, 16, False), ("sv_relief", "dielectric", 128, 32, False),
-        ("sv_relief", "dielectric", 256, 16, False), ("sv_coated", "dielectric+coat", 64, 16, True),
-        ("sv_coated", "dielectric+coat", 128, 16, False)]
+        ("sv_relief", "dielectric", 256, 16, False), ("sv_relief", "dielectric", 512, 16, False),
+        ("sv_relief", "auto", 128, 16, False), ("sv_relief", "auto", 256, 16, False),
+        ("sv_coated", "dielectric+coat", 64, 16, True), ("sv_coated", "dielectric+coat", 128, 16, False)]
 """(capture, structure, texels per side, lights, whether to fit twice to measure the compile time).  The kernels
 work on tiles of 1024 texels whatever the capture's size, so a structure's compile time is measured once, at
-64², and the other sizes are fitted once (cold, in a fresh process)."""
+64², and the other sizes are fitted once (cold, in a fresh process).  ``auto``: the structure searched (the
+search's candidates on a subset of 1024 texels, then the chosen one on every texel), as the command does by
+default."""
 QUICK = [("sv_relief", "dielectric", 32, 16, True), ("sv_relief", "dielectric", 64, 16, False)]
 
 
@@ -102,7 +105,8 @@ def one(args) -> dict:
             walls.append(time.perf_counter() - t0)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     mm, cov = result.material, result.material.coverage
-    row = {"capture": name, "structure": structure, "texels": size * size, "lights": lights,
+    chosen = structure if structure != "auto" else f"auto: {result.structure}"
+    row = {"capture": name, "structure": chosen, "texels": size * size, "lights": lights,
            "cold_s": walls[0], "warm_s": walls[-1] if twice else float("nan"),
            "compile_s": max(walls[0] - walls[1], 0.0) if twice else float("nan"),
            "texel_steps": result.metrics["texel_steps"], "shared_steps": result.metrics["shared_steps"],
@@ -159,7 +163,8 @@ def plot(rows, path: Path) -> None:
 def _groups(rows):
     out = {}
     for r in rows:
-        out.setdefault((r["capture"], r["lights"]), []).append(r)
+        out.setdefault((r["capture"] + (", searched" if r["structure"].startswith("auto") else ""),
+                        r["lights"]), []).append(r)
     return out
 
 

@@ -62,6 +62,26 @@ def _parse_freeze(items):
     return out
 
 
+def _parse_smooth(items):
+    """``--smooth TAU`` (every map) or ``--smooth NAME=TAU`` (repeated): see :class:`openpbr_fit._spatial.Smoothing`."""
+    if not items:
+        return None
+    out = {}
+    for item in items:
+        name, _, text = item.rpartition("=")
+        try:
+            tau = float(text)
+        except ValueError:
+            raise ValueError(f"--smooth {item!r}: expected TAU or NAME=TAU (an expected neighbour difference > 0)"
+                             ) from None
+        if not name:
+            if len(items) > 1:
+                raise ValueError(f"--smooth {item!r}: one TAU for every map, or NAME=TAU entries, not both")
+            return tau
+        out[name.strip()] = tau
+    return out
+
+
 def _cmd_fit(args) -> int:
     import time
 
@@ -71,6 +91,10 @@ def _cmd_fit(args) -> int:
 
     if args.maps:
         return _cmd_fit_maps(args)
+    given = [flag for flag, name in (("--fit-normals/--keep-normals", "fit_normals"), ("--smooth", "smooth"))
+             if getattr(args, name) is not None]
+    if given:
+        raise ValueError(f"{', '.join(given)}: only with --maps OUTDIR (texture maps)")
     if not args.output:
         raise ValueError("give -o MATERIAL.json (a material for the whole sample) or --maps OUTDIR (texture maps)")
     if Path(args.output).suffix.lower() != ".json":
@@ -130,13 +154,16 @@ def _cmd_fit_maps(args) -> int:
     from ._capture import input_files
     from ._maps import MAPS_FOLDER, fill_folder, is_maps_folder
     from ._progress import Bar
-    from ._spatial import fit_maps
+    from ._spatial import Smoothing, fit_maps
 
     given = [name for name in MAPS_ONLY if getattr(args, name) not in (None, False, [], ())
              and getattr(args, name) != args.fit_parser.get_default(name)]
     if given:
         flags = ", ".join("--" + n.replace("_", "-") if n != "output" else "-o" for n in given)
         raise ValueError(f"{flags}: not used with --maps (the maps folder holds material.json and material.mtlx)")
+    smooth = _parse_smooth(args.smooth)
+    if smooth is not None:
+        Smoothing(smooth)  # (a bad name or value fails before anything is staged)
     inputs = input_files(args.folder)
     with Outputs(force=args.force, inputs=inputs) as out:
         staged = out.folder(args.maps, "--maps", is_maps_folder, MAPS_FOLDER)
@@ -158,8 +185,8 @@ def _cmd_fit_maps(args) -> int:
 
         normals = None if args.fit_normals is None else args.fit_normals
         result = fit_maps(args.folder, structure=args.structure, normals=normals, freeze=_parse_freeze(args.freeze),
-                          dtype=args.dtype, weight_floor=args.weight_floor, masking=args.masking, progress=progress,
-                          log=log)
+                          smooth=smooth, dtype=args.dtype, weight_floor=args.weight_floor, masking=args.masking,
+                          progress=progress, log=log)
         if bar is not None:
             bar.close()
         fill_folder(result.material, staged)
@@ -237,6 +264,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "geometry is per-pixel maps: their normals are kept unless this is given)")
     p.add_argument("--keep-normals", dest="fit_normals", action="store_false",
                    help="with --maps: keep the capture geometry's normals")
+    p.add_argument("--smooth", action="append", metavar="[NAME=]TAU",
+                   help="with --maps: a smoothness prior (not the default): neighbouring texels' values differ by "
+                        "about TAU (every map and the normal's slopes), or NAME=TAU per map (geometry_normal for "
+                        "the slopes), repeated")
     p.add_argument("--mtlx", help="also write the material as MaterialX")
     p.add_argument("--report", metavar="DIR", help="write measured/fitted/error PNGs per image (a table or MERL file: measured and fitted slices "
                         "in theta_h, and spheres under three lights) and cost against time")

@@ -128,8 +128,13 @@ def test_coated_base_colour_and_shared_coat_and_the_hidden_roughness_undetermine
     assert result.shared_std_errors["coat_ior"] < 0.01
 
 
-def test_standard_errors_cover_the_truth_at_one_percent_noise():
-    result = fit_window("sv_relief", 48, 48, "dielectric", noise=0.01)
+@pytest.fixture(scope="module")
+def noisy():
+    return window("sv_relief", 48, 48, 0.01), fit_window("sv_relief", 48, 48, "dielectric", noise=0.01)
+
+
+def test_standard_errors_cover_the_truth_at_one_percent_noise(noisy):
+    _, result = noisy
     gt = truth("sv_relief")
     cov = result.material.coverage
     z = (result.material.maps["base_color"][cov] - gt.maps["base_color"][cov]) / np.maximum(
@@ -137,6 +142,35 @@ def test_standard_errors_cover_the_truth_at_one_percent_noise():
     inside = np.mean(np.abs(z) <= 1.96)
     assert 0.85 <= inside <= 0.99, inside  # nominal 95 %
     assert 0.005 < result.metrics["sigma"] < 0.02
+
+
+def test_smoothness_prior_lowers_the_noisy_colour_error_and_its_cost_falls_every_sweep(noisy):
+    from openpbr_fit._spatial._smooth import neighbours
+
+    samples, plain = noisy
+    gt = truth("sv_relief")  # (its base colour is smooth: neighbours differ by 0.0003 at the median)
+    smooth = opf.fit_maps(samples, structure="dielectric", smooth={"base_color": 0.003})
+
+    def rms(result):
+        return float(np.sqrt(np.mean(errors(result, gt, "base_color") ** 2)))
+
+    assert rms(smooth) < 0.8 * rms(plain), (rms(smooth), rms(plain))
+    record = smooth.material.fit["smoothing"]
+    history = record["cost_history"]
+    assert len(history) >= 2 and all(b <= a * (1 + 1e-6) for a, b in zip(history, history[1:]))
+    assert record["scales"] == {"base_color": 0.003} and record["prior_cost"] > 0
+    # the prior costs the data little: the residuals stay at the noise level
+    assert smooth.metrics["relative_rmse"] < 1.05 * plain.metrics["relative_rmse"]
+    # (the roughness is not smoothed: it stays the plain fit's, within its own noise)
+    assert np.median(np.abs(smooth.material.maps["specular_roughness"] - plain.material.maps["specular_roughness"])
+                     ) < 0.003
+    # the grid: a texel's neighbours, -1 outside the covered texels
+    nb = neighbours(np.array([0, 1, 3]), (2, 2))  # texels (0, 0), (0, 1), (1, 1)
+    assert nb.tolist() == [[-1, -1, -1, 1], [-1, 2, 0, -1], [1, -1, -1, -1]]
+    with pytest.raises(ValueError, match="--smooth base_colour: unknown parameter"):
+        opf.fit_maps(samples, smooth={"base_colour": 0.01})
+    with pytest.raises(ValueError, match="expected neighbour difference > 0"):
+        opf.fit_maps(samples, smooth=0.0)
 
 
 def test_maps_fit_of_a_table_is_refused():
@@ -224,11 +258,19 @@ def test_command_line_writes_a_maps_folder_and_keeps_it(small_capture, tmp_path)
     from openpbr_fit._cli import main
 
     out = tmp_path / "maps"
-    assert main(["fit", str(small_capture), "--maps", str(out), "--structure", "dielectric", "--quiet"]) == 0
+    assert main(["fit", str(small_capture), "--maps", str(out), "--structure", "dielectric", "--quiet",
+                 "--smooth", "base_color=0.01", "--smooth", "geometry_normal=0.05"]) == 0
     back = opf.load_material(out)
     assert isinstance(back, MaterialMaps) and back.shape == (SIZE, SIZE)
     assert {"base_color", "specular_roughness", NORMAL_MAP} <= set(back.maps)
     assert back.fit["structure"] == "dielectric" and back.fit["metrics"]["relative_rmse"] < 0.01
+    assert back.fit["smoothing"]["scales"] == {"base_color": 0.01, "geometry_normal": 0.05}
+    # maps-only options without --maps, and a bad prior, are refused before anything is written
+    assert main(["fit", str(small_capture), "-o", str(tmp_path / "y.json"), "--smooth", "0.01"]) == 2
+    assert main(["fit", str(small_capture), "--maps", str(tmp_path / "m3"), "--smooth", "rough=0.1"]) == 2
+    assert main(["fit", str(small_capture), "--maps", str(tmp_path / "m3"), "--smooth", "0.1", "--smooth",
+                 "base_color=0.1"]) == 2
+    assert not (tmp_path / "y.json").exists() and not (tmp_path / "m3").exists()
     before = (out / "material.json").read_bytes()
     assert main(["fit", str(small_capture), "--maps", str(out), "--structure", "dielectric", "--quiet"]) == 2
     assert (out / "material.json").read_bytes() == before  # (not replaced without --force)

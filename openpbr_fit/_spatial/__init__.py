@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Tuple
+from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Tuple, Union
 
 import jax
 import jax.numpy as jnp
@@ -39,11 +39,12 @@ from ._determined import Undetermined, shared_inverse, undetermined
 from ._layout import Texels, texels_of
 from ._search import SEARCH_LAYERS, SpatialSearch
 from ._select import Evidence, MapTest, noise_variance, score, wald
+from ._smooth import Smoothing
 from ._solver import Normal, SpatialSolver
 from ._starts import highlight_normals, photometric_stereo
 
 __all__ = ["fit_maps", "MapsResult", "MapsConfig", "SpatialKey", "SpatialSearch", "SpatialSolver", "MapTest",
-           "Evidence", "SEARCH_LAYERS", "DEFAULT_MAPS"]
+           "Evidence", "Smoothing", "SEARCH_LAYERS", "DEFAULT_MAPS"]
 
 
 @dataclass(frozen=True)
@@ -114,7 +115,8 @@ def _starts(texels: Texels) -> TexelStarts:
 
 
 def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, freeze: Optional[Mapping] = None,
-             dtype: str = "float32", weight_floor: float = 0.01, masking: str = "separable",
+             smooth: Union[None, float, Mapping[str, float], Smoothing] = None, dtype: str = "float32",
+             weight_floor: float = 0.01, masking: str = "separable",
              progress: Optional[Callable[[str, int, int], None]] = None, log: Optional[Callable[[str], None]] = None,
              config: Optional[MapsConfig] = None) -> MapsResult:
     """Fit a spatially varying OpenPBR material to a capture (a folder or its :class:`~openpbr_fit.Samples`).
@@ -124,6 +126,8 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
     * ``normals``: fit the shading normal per texel (None: yes, unless the capture's geometry is per-pixel
       ``maps``, whose normals are kept).
     * ``freeze``: ``{name: value}`` shared values held fixed.
+    * ``smooth``: a smoothness prior on the maps (:mod:`._smooth`; not the default): the expected difference
+      between neighbouring texels' values, one for every map and the normal's slopes, or ``{name: τ}``.
     * ``progress(stage, done, total)``: called as texels converge; ``log(line)``: the search's lines.
     """
     t0 = time.perf_counter()
@@ -131,6 +135,7 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
     say = log or (lambda line: None)
     samples = data if isinstance(data, Samples) else load_samples(data)
     fixed = {k: check_value(k, v, where="freeze (--freeze)") for k, v in (freeze or {}).items()}
+    smoothing = smooth if isinstance(smooth, Smoothing) or smooth is None else Smoothing(smooth)
     if normals is None:
         normals = not _has_normal_maps(samples)
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
@@ -179,6 +184,12 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
         precision = "float64" if dtype == "float64" else "float32"
         final, decisions, found = _decide(final, texels, every_start, est, cfg, normals, precision, masking, fixed,
                                           bar, say)
+        smoothed = None
+        if smoothing is not None:
+            final, smoothed = _smoothed(final, smoothing, cfg, found.sigma2)
+            say(f"smoothness prior: {len(smoothed.history) - 1} sweeps, cost {smoothed.history[0]:.4g} -> "
+                f"{smoothed.history[-1]:.4g} (its prior's part {smoothed.prior_cost:.4g})")
+            found = _found(final, texels, cfg, precision)
         maps, std, values = _maps_of(final, found)
     rmse = float(np.sqrt(2.0 * final.cost / max(found.m, 1)))
     warnings = _undetermined_warnings(found, final.partition)
@@ -195,6 +206,9 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
            "decisions": {k: e.as_dict() for k, e in decisions.items()},
            "shared_std_errors": dict(found.test.shared_std), "undetermined": _undetermined_of(found),
            "candidates": candidates, "warnings": warnings, "wall_time": time.perf_counter() - t0}
+    if smoothed is not None:
+        fit["smoothing"] = {**smoothing.as_dict(), "sweeps_run": len(smoothed.history) - 1,
+                            "cost_history": smoothed.history, "prior_cost": smoothed.prior_cost}
     material = Material(values, name=_name_of(samples))
     material.fit = fit
     return MapsResult(MaterialMaps(material, maps, coverage=coverage.reshape(texels.shape), std_errors=std, fit=fit),
@@ -270,6 +284,13 @@ def _decide(fit: CandidateFit, texels: Texels, starts: TexelStarts, est, cfg: Ma
         fit = _shared_again(fit, drop, mean, add, starts, cfg, normals and not flat, masking, fixed, bar)
         found = _found(fit, texels, cfg, precision)
     return fit, decisions, found
+
+
+def _smoothed(fit: CandidateFit, smoothing: Smoothing, cfg: MapsConfig, sigma2: float):
+    """The fit with its texels at the smoothness prior's minimum (:mod:`._smooth`), their costs the data's."""
+    s = smoothing.run(cfg.solver, fit.tiles, fit.solution.p, fit.solution.q, sigma2)
+    solution = fit.solution._replace(p=s.p, cost=s.data_cost, steps=fit.solution.steps + s.texel_steps)
+    return replace(fit, solution=solution), s
 
 
 def _mean_value(fit: CandidateFit, name: str, undetermined_at: Optional[np.ndarray]):

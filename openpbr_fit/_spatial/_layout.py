@@ -48,6 +48,10 @@ class Texels:
         """The texels ``rows`` alone."""
         return Texels(self.index[rows], self.shape, self.take(rows), self.present[rows], self.sample[rows])
 
+    def with_arrays(self, **extra: np.ndarray) -> "Texels":
+        """The texels with more per-texel arrays (each (T, ...)), carried into their problems by name."""
+        return Texels(self.index, self.shape, {**self.arrays, **extra}, self.present, self.sample)
+
     def slots_only(self, keep: np.ndarray) -> "Texels":
         """The texels with the weight of every slot outside ``keep`` (K,) bool set to 0 (held out)."""
         arrays = dict(self.arrays)

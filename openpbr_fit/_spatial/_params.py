@@ -79,6 +79,17 @@ class TexelPartition(eqx.Module):
         normal = normal_from_slopes(p[i:i + 2]) if self.normals else None
         return values, normal
 
+    def texel_x(self, p):
+        """One texel's mapped values and normal slopes as one vector (P,) (what a smoothness prior compares)."""
+        parts, i = [], 0
+        for n in self.mapped:
+            c = PARAMETERS[n].channels
+            parts.append(jnp.reshape(to_constrained(n, p[i:i + c]), (c,)))
+            i += c
+        if self.normals:
+            parts.append(p[i:i + 2])
+        return jnp.concatenate(parts) if parts else p[:0]
+
     def mapped_values(self, p: np.ndarray) -> Tuple[Dict[str, np.ndarray], Optional[np.ndarray]]:
         """The mapped values {name: (T,) or (T, 3)} and unit normals (T, 3) of p (T, P) (host arrays)."""
         out, i = {}, 0

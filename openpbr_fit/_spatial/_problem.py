@@ -18,7 +18,7 @@ The kernels here work on a tile of texels of one shape:
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import equinox as eqx
 import jax
@@ -49,13 +49,21 @@ class TexelProblem(eqx.Module):
     weight: jax.Array
     p_lo: jax.Array
     p_hi: jax.Array
+    prior_target: Optional[jax.Array] = None
+    """(B, P) where a smoothness prior pulls each texel's values (:meth:`TexelPartition.texel_x`), or None."""
+    prior_weight: Optional[jax.Array] = None
+    """(B, P) the prior residual's weight per entry (:mod:`._smooth`)."""
 
     def residual(self, p, q, t):
-        """Texel ``t``'s residuals (K * 3,) at its p (P,) and the shared q (Q,) (``t``: its row in the tile)."""
+        """Texel ``t``'s residuals (K * 3,) at its p (P,) and the shared q (Q,) (``t``: its row in the tile), and
+        with a prior its P prior residuals after them."""
         values, normal = self.partition.texel_values(p, q)
         pred = texel_prediction(values, self.structure, self.wo[t], self.wi[t], self.illuminance[t],
                                 self.exposure[t], normal)
-        return jnp.ravel((pred - self.observed[t]) * self.weight[t])
+        r = jnp.ravel((pred - self.observed[t]) * self.weight[t])
+        if self.prior_target is None:
+            return r
+        return jnp.concatenate([r, self.prior_weight[t] * (self.partition.texel_x(p) - self.prior_target[t])])
 
 
 class TexelSteps(NamedTuple):

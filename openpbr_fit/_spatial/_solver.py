@@ -47,14 +47,22 @@ class Tiles:
         sub.size, sub.p_lo, sub.p_hi = self.size, self.p_lo, self.p_hi
         return sub
 
+    def with_prior(self, target: np.ndarray, weight: np.ndarray) -> "Tiles":
+        """The same tiles with a smoothness prior on every texel (target and weight (T, P), :mod:`._smooth`)."""
+        out = self.of(np.arange(self.texels.count))
+        out.texels = self.texels.with_arrays(prior_target=target, prior_weight=weight)
+        return out
+
     def problem(self, rows: np.ndarray) -> TexelProblem:
         """The problem of texels ``rows`` (at most ``size``), padded to ``size`` with weight 0."""
         pad = self.size - len(rows)
         take = np.concatenate([rows, np.full(pad, rows[0], dtype=rows.dtype)]) if pad else rows
         a = self.texels.take(take)
         if pad:
-            a["weight"] = a["weight"].copy()
-            a["weight"][len(rows):] = 0.0
+            for name in ("weight", "prior_weight"):
+                if name in a:
+                    a[name] = a[name].copy()
+                    a[name][len(rows):] = 0.0
         arrays = {k: device_array(v, self.dtype) for k, v in a.items()}
         return TexelProblem(self.partition, self.structure, p_lo=self.p_lo, p_hi=self.p_hi, **arrays)
 
