@@ -33,7 +33,7 @@ from .._maps import NORMAL_MAP, MaterialMaps
 from .._material import Material, check_value
 from .._parameters import PARAMETERS
 from .._reparam import as_python, to_constrained
-from ._candidate import (DEFAULT_MAPS, CandidateFit, SpatialKey, TexelStarts, heldout_cost, shared_free,
+from ._candidate import (DEFAULT_MAPS, CandidateFit, SpatialKey, TexelStarts, heldout_costs, shared_free,
                          solve_candidate, solve_split)
 from ._determined import Undetermined, shared_inverse, undetermined
 from ._layout import Texels, texels_of
@@ -52,9 +52,11 @@ class MapsConfig:
     """The settings of a spatially varying fit."""
 
     solver: SpatialSolver = field(default_factory=SpatialSolver)
-    search_solver: SpatialSolver = field(default_factory=lambda: SpatialSolver(outer_steps=10, restarts=1))
-    """The search's candidates' solve (fewer shared steps: the search ranks them; the chosen one is solved again
-    with ``solver``)."""
+    search_solver: SpatialSolver = field(default_factory=lambda: SpatialSolver(outer_steps=10, restarts=1,
+                                                                               outer_rtol=1e-3))
+    """The search's candidates' solve: fewer shared steps, each stopping where it gains less than 0.1 % (the
+    search ranks candidates by 2 % margins; the chosen one is solved again with ``solver``).  On the relief
+    capture the search took 146 s instead of 184 s (the shared steps' 91 s fell to 58 s), with the same choice."""
     search: SpatialSearch = field(default_factory=SpatialSearch)
     test: MapTest = field(default_factory=MapTest)
     heldout_every: int = 5
@@ -149,15 +151,17 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
         sub_train, sub_held = train.subset(sub), texels.slots_only(held).subset(sub)
         sub_starts = _starts(sub_train)
 
-        def candidate(key: SpatialKey) -> CandidateFit:
-            c = solve_candidate(key, sub_train, sub_starts, est, cfg.search_solver, normals, jdt, masking, fixed)
-            c.heldout_cost = heldout_cost(c, sub_held, cfg.solver) if held.any() else c.cost
+        def candidate(key: SpatialKey, parent: Optional[CandidateFit] = None) -> CandidateFit:
+            c = solve_candidate(key, sub_train, sub_starts, est, cfg.search_solver, normals, jdt, masking, fixed,
+                                parent=parent)
+            c.heldout_texels = heldout_costs(c, sub_held, cfg.solver) if held.any() else c.solution.cost
+            c.heldout_cost = float(np.sum(c.heldout_texels))
             return c
 
         whole = texels.subset(sub)  # (the subset on every image)
         whole_starts = sub_starts if not held.any() else _starts(whole)
         if structure == "auto":
-            key, seen = cfg.search.run(candidate, say)
+            key, seen = cfg.search.run(candidate, say, cfg.significance ** 2)
             # the chosen structure's subset on every image, from the search's shared values, with every step
             first = solve_candidate(key, whole, whole_starts, est, cfg.solver, normals, jdt, masking, fixed,
                                     shared_start=seen[key].solution.q)
@@ -165,8 +169,8 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
             key = SpatialKey.parse(structure)
             first = solve_candidate(key, whole, whole_starts, est, cfg.solver, normals, jdt, masking, fixed)
             seen = {key: first}
-        candidates = [{"structure": k.label, "training_cost": c.cost, "heldout_cost": c.heldout_cost}
-                      for k, c in seen.items()]
+        candidates = [{"structure": k.label, "training_cost": c.cost, "heldout_cost": c.heldout_cost,
+                       **({"comparison": c.comparison} if c.comparison else {})} for k, c in seen.items()]
 
         def bar(done, total):  # (a texel's solve from each of its starts counts)
             if progress is not None:

@@ -13,20 +13,24 @@ lower ones (a narrow highlight between the lights is otherwise out of reach); a 
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
 
+import jax.numpy as jnp
 import numpy as np
 
 from .._bsdf import Structure, structure_of
 from .._fit._starts import Estimates, free_for, layer_values, started
 from .._fit._structure import Key
 from .._parameters import defaults
+from .._reparam import as_python
 from ._layout import Texels
 from ._params import TexelPartition
 from ._solver import SpatialSolution, SpatialSolver, Tiles
 
-__all__ = ["DEFAULT_MAPS", "SpatialKey", "TexelStarts", "CandidateFit", "shared_free", "solve_candidate", "solve_split"]
+__all__ = ["DEFAULT_MAPS", "SpatialKey", "TexelStarts", "CandidateFit", "shared_free", "solve_candidate", "solve_split",
+           "heldout_costs"]
 
 DEFAULT_MAPS = ("base_color", "specular_roughness")
 """Mapped in every structure (besides the normal and a mixed base's metalness); the tests of :mod:`._select`
@@ -167,6 +171,10 @@ class CandidateFit:
     tiles: Tiles
     heldout_cost: Optional[float] = None
     """½‖r‖² over the held-out images' samples (None: none held out)."""
+    heldout_texels: Optional[np.ndarray] = None
+    """(T,) each texel's share of ``heldout_cost``."""
+    comparison: Optional[Dict[str, Any]] = None
+    """The search's judgement against the structure it was compared with (:mod:`._search`)."""
 
     @property
     def cost(self) -> float:
@@ -175,19 +183,25 @@ class CandidateFit:
 
 def solve_candidate(key: SpatialKey, texels: Texels, starts: TexelStarts, est: Estimates, solver: SpatialSolver,
                     normals: bool, dtype, masking: str, fixed: Mapping[str, Any] = {},
-                    extra_maps: Sequence[str] = (), progress=None, shared_start: Optional[np.ndarray] = None
-                    ) -> CandidateFit:
+                    extra_maps: Sequence[str] = (), progress=None, shared_start: Optional[np.ndarray] = None,
+                    parent: Optional[CandidateFit] = None) -> CandidateFit:
     """The fit of structure ``key`` over ``texels`` from the texels' ``starts`` (see the module);
-    ``shared_start``: the shared unknowns q to start from (another fit's of the same structure)."""
+    ``shared_start``: the shared unknowns q to start from (another fit's of the same structure); ``parent``: the
+    fit of a structure that ``key`` extends by a layer, whose shared values start the ones they share (the grid
+    of shared starts then spans the new layer's parameters only)."""
     values = base_values(key, {**defaults(), **fixed}, est, tuple(fixed))
     mapped = DEFAULT_MAPS + (("base_metalness",) if key.base == "mixed" else ()) + tuple(extra_maps)
     free = shared_free(values, key, mapped, tuple(fixed))
+    if parent is not None:
+        fitted = as_python(parent.partition.shared.unpack(jnp.asarray(parent.solution.q)))
+        values.update({n: fitted[n] for n in parent.partition.shared.free if n in free})
     partition, structure, tiles, begin = _set_up(values, mapped, free, texels, solver, normals, dtype, masking)
     texel_start = texel_starts(partition, key, starts, begin)
     if shared_start is not None:
         q0 = np.asarray(shared_start, dtype=float)
     else:
-        q0 = _best_on_grid(key, partition, begin, free, tiles, texel_start[0], solver)
+        new_layers = tuple(k for k in key.layers if parent is None or k not in parent.key.layers)
+        q0 = _best_on_grid(new_layers, partition, begin, free, tiles, texel_start[0], solver)
     box = tuple(np.asarray(b, dtype=float) for b in partition.shared.box())
     sol = solver.solve(tiles, texel_start, q0, box, progress)
     return CandidateFit(key, partition, structure, values, sol, tiles)
@@ -214,13 +228,12 @@ def _set_up(values, mapped, free, texels: Texels, solver: SpatialSolver, normals
     return partition, structure, Tiles(texels, partition, structure, solver.tile, dtype), begin
 
 
-def _best_on_grid(key: SpatialKey, partition: TexelPartition, values: Mapping[str, Any], free: Sequence[str],
+def _best_on_grid(layers: Sequence[str], partition: TexelPartition, values: Mapping[str, Any], free: Sequence[str],
                   tiles: Tiles, start: np.ndarray, solver: SpatialSolver) -> np.ndarray:
-    """The shared start of :data:`SHARED_GRID` (its points over the structure's layers' free parameters) whose
-    brief texel solve costs least; the plain start without a grid."""
-    import itertools
-
-    axes = {n: vals for layer in key.layers for n, vals in SHARED_GRID.get(layer, {}).items() if n in free}
+    """The shared start of :data:`SHARED_GRID` (its points over the free parameters of ``layers``) whose brief
+    texel solve costs least; the plain start without a grid.  (Over every layer of a structure at once the grid
+    was their product: 144 points for coat, fuzz and film, 6 minutes of a coated capture's search.)"""
+    axes = {n: vals for layer in layers for n, vals in SHARED_GRID.get(layer, {}).items() if n in free}
     plain = np.asarray(partition.shared.pack(values), dtype=float)
     if not axes:
         return plain
@@ -234,7 +247,7 @@ def _best_on_grid(key: SpatialKey, partition: TexelPartition, values: Mapping[st
     return best
 
 
-def heldout_cost(fit: CandidateFit, heldout: Texels, solver: SpatialSolver) -> float:
-    """½‖r‖² of the held-out slots at the fit's unknowns (the same texels, their other images)."""
+def heldout_costs(fit: CandidateFit, heldout: Texels, solver: SpatialSolver) -> np.ndarray:
+    """Each texel's ½‖r_t‖² over its held-out slots at the fit's unknowns (the same texels, their other images)."""
     tiles = Tiles(heldout, fit.partition, fit.structure, solver.tile, fit.tiles.dtype)
-    return float(solver.costs(tiles, fit.solution.p, fit.solution.q).sum())
+    return solver.costs(tiles, fit.solution.p, fit.solution.q)
