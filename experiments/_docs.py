@@ -64,6 +64,24 @@ def _put(name: str, text: str, path: Path) -> bool:
     return True
 
 
+def arguments(doc: str):
+    """An experiment's command line: ``--quick``, ``--out DIR`` (default experiments/results) and ``--no-docs``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
+    ap.add_argument("--no-docs", action="store_true")
+    return ap
+
+
+def publish(name: str, text: str, docs: bool) -> None:
+    """Print an experiment's table and, where ``docs``, put it into its docs section (:func:`replace_section`)."""
+    print(text)
+    if docs:
+        replace_section(name, text)
+
+
 def replace_section(name: str, text: str) -> bool:
     """Put ``text`` into the docs section ``name`` (see :data:`SECTIONS`) and refresh the README's headlines;
     False if the section's markers are absent."""

@@ -40,7 +40,6 @@ section ``svbrdf-alternatives`` (docs/maps.md) unless ``--quick`` or ``--no-docs
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 import time
@@ -65,6 +64,7 @@ from openpbr_fit._spatial._candidate import SpatialKey, TexelStarts, solve_candi
 from openpbr_fit._spatial._layout import texels_of  # noqa: E402
 from openpbr_fit._spatial._solver import SpatialSolver, Tiles  # noqa: E402
 from openpbr_fit._spatial._starts import highlight_normals, photometric_stereo  # noqa: E402
+from _docs import arguments, publish  # noqa: E402
 
 SECTION = "svbrdf-alternatives"
 CAPTURE = "sv_relief"
@@ -378,11 +378,7 @@ def write(runs: List[Run], out: Path, text: str) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
-    ap.add_argument("--no-docs", action="store_true")
-    args = ap.parse_args(argv)
+    args = arguments(__doc__).parse_args(argv)
     cfg = QUICK if args.quick else FULL
     s = setup(cfg["origin"], cfg["size"])
     say = lambda r: print(f"{r.method}: share {r.share:.3f}, cost {r.cost:.3g}, wall {r.wall_s:.2f} s, "  # noqa: E731
@@ -402,11 +398,7 @@ def main(argv=None) -> int:
     text = table(runs, s.tiles.texels.count, f"`{CAPTURE}`, the {size} × {size} window at rows and columns "
                  f"{at}..{at + size}")
     write(runs, Path(args.out), text)
-    print(text)
-    if not (args.quick or args.no_docs):
-        from _docs import replace_section
-
-        replace_section(SECTION, text)
+    publish(SECTION, text, docs=not (args.quick or args.no_docs))
     return 0
 
 

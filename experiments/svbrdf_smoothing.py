@@ -16,7 +16,6 @@ Writes DIR/svbrdf_smoothing.md and .csv, and the docs section ``svbrdf-smoothing
 
 from __future__ import annotations
 
-import argparse
 import csv
 import sys
 import time
@@ -29,6 +28,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "experiments"))
 
 import openpbr_fit as opf  # noqa: E402
+from _docs import arguments, publish  # noqa: E402
 from openpbr_fit._maps import NORMAL_MAP, MaterialMaps  # noqa: E402
 
 CAPTURE = "sv_relief"
@@ -73,11 +73,7 @@ def label(prior) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
-    ap.add_argument("--no-docs", action="store_true")
-    args = ap.parse_args(argv)
+    args = arguments(__doc__).parse_args(argv)
     size, at = (24, 52) if args.quick else (32, 48)
     gt = MaterialMaps.load(ROOT / "data_synthetic" / CAPTURE / "ground_truth")
     rows = []
@@ -112,11 +108,7 @@ def main(argv=None) -> int:
         w = csv.DictWriter(fh, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
-    print(text)
-    if not (args.quick or args.no_docs):
-        from _docs import replace_section
-
-        replace_section(SECTION, text)
+    publish(SECTION, text, docs=not (args.quick or args.no_docs))
     return 0
 
 
