@@ -83,6 +83,24 @@ def test_relief_maps_are_recovered_where_the_data_determine_them(relief):
     assert np.all(relief.material.maps[NORMAL_MAP][~cov] == [0.0, 0.0, 1.0])
 
 
+def test_texels_the_data_do_not_determine_hold_the_determined_mean():
+    # the window's top four rows keep one image only: three residuals for six unknowns per texel
+    part = window("sv_relief", 48, 48)
+    row = np.asarray(part.pixel) // part.meta.width - 48
+    starved = row < 4
+    result = opf.fit_maps(part.select(np.flatnonzero(~starved | (np.asarray(part.image) == 0))),
+                          structure="dielectric")
+    cov = result.material.coverage
+    rough, sd = result.material.maps["specular_roughness"][cov], result.material.std_errors["specular_roughness"][cov]
+    top = (np.arange(SIZE * SIZE) // SIZE < 4)  # (the covered texels in image order: the window's rows)
+    filled = sd == 1.0  # (a range-wide standard error: the range [0, 1])
+    assert filled[top].mean() > 0.9 and not filled[~top].any()
+    np.testing.assert_allclose(rough[filled], rough[~filled].mean(), rtol=1e-6)
+    assert result.decisions["specular_roughness"].decision == "map"
+    assert abs(result.decisions["specular_roughness"].undetermined - filled.mean()) < 1e-9
+    assert any(w.startswith("specular_roughness: the data do not determine it at") for w in result.warnings)
+
+
 def test_relief_decisions_map_what_varies_and_share_the_rest(relief):
     d = relief.decisions
     assert {n: d[n].decision for n in ("base_color", "specular_roughness", NORMAL_MAP)} == dict.fromkeys(

@@ -35,7 +35,7 @@ from .._parameters import PARAMETERS
 from .._reparam import as_python, to_constrained
 from ._candidate import (DEFAULT_MAPS, CandidateFit, SpatialKey, TexelStarts, heldout_costs, shared_free,
                          solve_candidate, solve_split)
-from ._determined import Undetermined, shared_inverse, undetermined
+from ._determined import Undetermined, shared_inverse, texel_inverses, undetermined
 from ._layout import Texels, texels_of
 from ._search import SEARCH_LAYERS, SpatialSearch
 from ._select import Evidence, MapTest, noise_variance, score, wald
@@ -251,8 +251,10 @@ def _found(fit: CandidateFit, texels: Texels, cfg: MapsConfig, precision: str) -
     m = int(np.sum(texels.arrays["weight"] > 0))
     sigma2 = noise_variance(fit.solution.cost, m / max(texels.count, 1) - fit.partition.p_size, cfg.significance ** 2)
     eq = cfg.solver.bordered(fit.tiles, fit.solution.p, fit.solution.q)
-    inverse, unresolved = shared_inverse(eq.schur, cfg.uncertainty.rcond(precision), cfg.uncertainty.loading)
-    cov = eq.block_inverse + np.einsum("tpq,qr,tsr->tps", eq.sensitivity, inverse, eq.sensitivity)
+    rcond, loading = cfg.uncertainty.rcond(precision), cfg.uncertainty.loading
+    inverse, unresolved = shared_inverse(eq.schur, rcond, loading)
+    blocks, texel_unresolved = texel_inverses(eq.block, rcond, loading)
+    cov = blocks + np.einsum("tpq,qr,tsr->tps", eq.sensitivity, inverse, eq.sensitivity)
     var_u = sigma2 * np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0)
     variance = {}
     for n, sl in _columns(fit.partition.mapped).items():
@@ -263,8 +265,8 @@ def _found(fit: CandidateFit, texels: Texels, cfg: MapsConfig, precision: str) -
         sl = slice(fit.partition.p_size - 2, fit.partition.p_size)
         slopes = fit.solution.p[:, sl]
         variance[NORMAL_MAP] = (var_u[:, sl].sum(1) / (1.0 + np.sum(slopes ** 2, axis=1)) ** 2)[:, None]
-    test = undetermined(fit.tiles, fit.solution.p, fit.solution.q, inverse, unresolved, variance, sigma2,
-                        cfg.significance)
+    test = undetermined(fit.tiles, fit.solution.p, fit.solution.q, inverse, unresolved, variance, texel_unresolved,
+                        sigma2, cfg.significance)
     return _Found(eq, sigma2, m, variance, test)
 
 

@@ -4,8 +4,9 @@ values.
 The homogeneous fit's test (:mod:`openpbr_fit._fit._uncertainty`), per texel:
 
 * a mapped parameter is undetermined at a texel where setting it to each end and the middle of its box (all of a
-  colour's channels at once) changes none of the texel's residuals by ``significance`` (0.1 %), or where its
-  standard error at a residual of ``significance`` spans half its range: a base's roughness under a coat of the
+  colour's channels at once) changes none of the texel's residuals by ``significance`` (0.1 %), where its
+  standard error at a residual of ``significance`` spans half its range, or where it loads on a direction of the
+  texel's block that the data do not resolve (a texel with fewer residuals than unknowns): a base's roughness under a coat of the
   same IOR, whose highlight vanishes, or a roughness whose highlight falls where no light is;
 * a shared parameter is undetermined where the same scan changes no residual of any texel by ``significance``,
   where its standard error at that residual level spans half its range, or where it loads on a direction of the
@@ -29,7 +30,7 @@ from .._reparam import to_constrained, to_unconstrained, u_limits
 from ._params import TexelPartition
 from ._problem import range_changes
 
-__all__ = ["Undetermined", "undetermined", "shared_inverse", "range_scan", "probes_of"]
+__all__ = ["Undetermined", "undetermined", "shared_inverse", "texel_inverses", "range_scan", "probes_of"]
 
 
 class Undetermined(NamedTuple):
@@ -89,6 +90,20 @@ def range_scan(tiles, p: np.ndarray, q: np.ndarray, probes: np.ndarray, masks: n
     return out
 
 
+def texel_inverses(blocks: np.ndarray, rcond: float, loading: float) -> Tuple[np.ndarray, np.ndarray]:
+    """The homogeneous fit's :func:`~openpbr_fit._fit._uncertainty.covariance` of every texel block at once
+    (T, P, P): (their inverses over the directions the data resolve, which entries (T, P) load on a direction
+    they do not)."""
+    blocks = np.nan_to_num(np.asarray(blocks, dtype=float), nan=0.0, posinf=0.0, neginf=0.0)
+    d = np.sqrt(np.clip(np.diagonal(blocks, axis1=1, axis2=2), 0.0, None))
+    d = np.where(d > 0, d, 1.0)
+    w, v = np.linalg.eigh(blocks / (d[:, :, None] * d[:, None, :]))
+    ok = w > rcond * np.maximum(w.max(axis=1, keepdims=True), 0.0)
+    inv = np.einsum("tik,tk,tjk->tij", v, np.where(ok, 1.0 / np.where(ok, w, 1.0), 0.0), v)
+    unresolved = np.any((np.abs(v) > loading) & ~ok[:, None, :], axis=2)
+    return inv / (d[:, :, None] * d[:, None, :]), unresolved
+
+
 def shared_inverse(schur: np.ndarray, rcond: float, loading: float) -> Tuple[np.ndarray, np.ndarray]:
     """(S⁻¹ over the directions the data resolve, which shared entries load on a direction they do not): the
     homogeneous fit's :func:`~openpbr_fit._fit._uncertainty.covariance` of S."""
@@ -98,19 +113,24 @@ def shared_inverse(schur: np.ndarray, rcond: float, loading: float) -> Tuple[np.
 
 
 def undetermined(tiles, p: np.ndarray, q: np.ndarray, inverse: np.ndarray, unresolved: np.ndarray,
-                 texel_variance: Dict[str, np.ndarray], sigma2: float, significance: float) -> Undetermined:
+                 texel_variance: Dict[str, np.ndarray], texel_unresolved: np.ndarray, sigma2: float,
+                 significance: float) -> Undetermined:
     """The test (see the module) at (p, q): ``texel_variance`` holds each mapped parameter's variance per
-    texel and channel, in its own units, at σ² = ``sigma2``; ``inverse`` and ``unresolved``: :func:`shared_inverse`
-    of S at (p, q)."""
+    texel and channel, in its own units, at σ² = ``sigma2``, and ``texel_unresolved`` (T, P) the entries of p
+    that load on a direction of their texel's block that the data do not resolve (:func:`texel_inverses`);
+    ``inverse`` and ``unresolved``: :func:`shared_inverse` of S at (p, q)."""
     partition: TexelPartition = tiles.partition
     names, probes, masks = probes_of(partition, q)
     flat = range_scan(tiles, p, q, probes, masks) < significance
     level = max(sigma2, significance ** 2) / sigma2
     values = jax.tree_util.tree_map(np.asarray, partition.shared.unpack(jnp.asarray(q)))
-    texels = {}
+    texels, i = {}, 0
     for j, n in enumerate(partition.mapped):
+        c = PARAMETERS[n].channels
         sd = np.sqrt(level * texel_variance[n]).reshape(len(p), -1)
-        texels[n] = flat[:, j] | np.any(sd > 0.5 * parameter_width(n, values), axis=1)
+        texels[n] = (flat[:, j] | np.any(sd > 0.5 * parameter_width(n, values), axis=1)
+                     | np.any(texel_unresolved[:, i:i + c], axis=1))
+        i += c
     shared, shared_std = {}, {}
     if partition.q_size:
         dxdu = np.asarray(jax.jvp(lambda u: jnp.concatenate([jnp.ravel(jnp.asarray(v)) for v in

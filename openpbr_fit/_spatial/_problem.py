@@ -33,7 +33,8 @@ __all__ = ["TexelProblem", "TexelSteps", "Bordered", "texel_steps", "bordered_te
 
 JITTER = 1e-9
 """Added to the diagonal of every texel block (relative to its trace) so that an undetermined direction (a
-normal's slope where no light reaches) gives a finite, damped solve."""
+normal's slope where no light reaches) gives a finite, damped solve (at least 16 ulp of the dtype's precision in
+the bordered terms)."""
 
 
 class TexelProblem(eqx.Module):
@@ -139,7 +140,7 @@ class Bordered(NamedTuple):
     shared_curvature: jax.Array
     """diag(B_tᵀB_t - B_tᵀA_t (A_tᵀA_t)⁻¹ A_tᵀB_t) (B, Q): each texel's curvature in q given its own p_t."""
     block: jax.Array
-    """A_tᵀA_t (B, P, P) (with the jitter)."""
+    """A_tᵀA_t (B, P, P) (without the jitter)."""
     border: jax.Array
     """A_tᵀB_t (B, P, Q)."""
     texel_gradient: jax.Array
@@ -166,8 +167,10 @@ def bordered_terms(problem: TexelProblem, p, q) -> Bordered:
     h = jnp.einsum("bki,bkj->bij", a, a)
     d = jnp.diagonal(h, axis1=-2, axis2=-1)
     scale = jnp.sum(d, axis=-1, keepdims=True) / max(n_p, 1)
-    h = h + jnp.eye(n_p, dtype=h.dtype) * (JITTER * scale + jnp.finfo(h.dtype).tiny)[:, :, None]
-    hinv = jnp.linalg.inv(h)
+    # (in float32 a jitter below its precision left a texel with fewer residuals than unknowns singular: its
+    # inverse's infinities made S non-finite, and the shared steps stopped)
+    jitter = max(JITTER, 16.0 * float(jnp.finfo(h.dtype).eps))
+    hinv = jnp.linalg.inv(h + jnp.eye(n_p, dtype=h.dtype) * (jitter * scale + jnp.finfo(h.dtype).tiny)[:, :, None])
     c = jnp.einsum("bki,bkj->bij", a, b)  # A_tᵀB_t (B, P, Q)
     sens = -jnp.einsum("bij,bjq->biq", hinv, c)
     bb = jnp.einsum("bki,bkj->bij", b, b)
