@@ -10,6 +10,15 @@ Readers
 - :func:`load_table` reads gonioreflectometer tables (``.npz`` or ``.csv``).
 - :func:`load_samples` dispatches on the path.
 
+``load_capture(folder, rows=(y0, y1))`` reads one band of image rows, y0 .. y1 - 1, of every image, of
+the mask and of the geometry maps, and builds the per-pixel geometry for those rows only, so that a
+process holds only its share of a large capture (``read_capture_description(folder).camera.height`` is
+the number of rows). A band's samples are exactly the full load's samples at the band's pixels, in the
+same order and with the same (global) ``pixel`` indices; joining the bands gives the full load. A band
+may hold no usable or lit pixel: the checks that concern the whole capture (no usable pixel, no light,
+no signal, an image that is all NaN, the share of negative values) and their warnings are left out, and
+such a band gives zero samples.
+
 Every reader returns a :class:`Samples`; every invalid input raises :class:`CaptureError`
 (a ``ValueError``) whose message names the file, the key / column and what was expected.
 
@@ -739,8 +748,10 @@ def _existing(path: Path, json_path: Path, key: str, what: str) -> Path:
 # ------------------------------------------------------------------------------------------------
 
 
-def _read_image(path: Path, key: str, width: int, height: int, *, channels: str = "rgb"):
-    """Read an image with OpenImageIO. Returns (values float64 (H, W, C), clipped bool (H, W), half_step).
+def _read_image(path: Path, key: str, width: int, height: int, *, channels: str = "rgb",
+                rows: tuple[int, int] | None = None):
+    """Read an image with OpenImageIO. Returns (values float64 (R, W, C), clipped bool (R, W), half_step),
+    where R is the number of rows read: all H rows, or rows y0 .. y1 - 1 for ``rows=(y0, y1)``.
 
     channels "rgb": 1 channel is replicated, >= 3 channels use the first three, 2 is an error.
     channels "one": exactly one channel. channels "xyz": at least 3, first three.
@@ -750,6 +761,7 @@ def _read_image(path: Path, key: str, width: int, height: int, *, channels: str 
     """
     import OpenImageIO as oiio
 
+    y0, y1 = _row_range(height, rows)
     inp = _open_image(path, key)
     try:
         spec = inp.spec()
@@ -765,15 +777,12 @@ def _read_image(path: Path, key: str, width: int, height: int, *, channels: str 
             raise CaptureError(path, key, f"image has {nch} channels; expected 3 (x, y, z)")
         base = spec.format.basetype
         int_max = {oiio.UINT8: 255, oiio.INT8: 127, oiio.UINT16: 65535, oiio.INT16: 32767}.get(base)
-        if int_max is not None:
-            data = inp.read_image(0, 0, 0, nch, spec.format)
-        else:
-            data = inp.read_image(0, 0, 0, nch, "float")
+        data = _read_pixels(inp, spec, nch, spec.format if int_max is not None else "float", rows)
         if data is None:
             raise CaptureError(path, key, f"OpenImageIO failed to read the pixels ({inp.geterror().strip()})")
     finally:
         inp.close()
-    data = np.asarray(data).reshape(height, width, nch)
+    data = np.asarray(data).reshape(y1 - y0, width, nch)
     if channels == "one":
         data = data[..., :1]
     elif nch >= 3:
@@ -784,9 +793,50 @@ def _read_image(path: Path, key: str, width: int, height: int, *, channels: str 
         clipped = (data >= int_max).any(axis=-1)
         values = data.astype(np.float64) / int_max
     else:
-        clipped = np.zeros((height, width), dtype=bool)
+        clipped = np.zeros(data.shape[:2], dtype=bool)
         values = data.astype(np.float64)
     return values, clipped, (0.5 / int_max if int_max is not None else 0.0)
+
+
+def _read_pixels(inp, spec, nch: int, fmt, rows: tuple[int, int] | None):
+    """Channels 0 .. nch - 1 of an open image's rows (all, or y0 .. y1 - 1 of ``rows``) in ``fmt``, or None
+    where OpenImageIO fails. Rows count from the top of the data window. A tiled file is read whole tiles
+    at a time (OpenImageIO reads no scanlines from it): the rows of tiles that cover the band, then cut."""
+    if rows is None:
+        return inp.read_image(0, 0, 0, nch, fmt)
+    y0, y1 = rows
+    if not spec.tile_width:
+        return inp.read_scanlines(0, 0, spec.y + y0, spec.y + y1, spec.z, 0, nch, fmt)
+    th = spec.tile_height
+    t0, t1 = y0 // th * th, min(-(-y1 // th) * th, spec.height)
+    data = inp.read_tiles(0, 0, spec.x, spec.x + spec.width, spec.y + t0, spec.y + t1,
+                          spec.z, spec.z + max(spec.depth, 1), 0, nch, fmt)
+    if data is None:
+        return None
+    return np.asarray(data).reshape(t1 - t0, spec.width, nch)[y0 - t0:y1 - t0]
+
+
+def _row_range(height: int, rows) -> tuple[int, int]:
+    """(y0, y1) of a band of image rows y0 .. y1 - 1, or (0, height) for None; ValueError unless ``rows`` is
+    two integers with 0 <= y0 < y1 <= height."""
+    if rows is None:
+        return 0, height
+    expected = f"expected (y0, y1), integers with 0 <= y0 < y1 <= {height} (camera.height): image rows y0 .. y1 - 1"
+    if not isinstance(rows, (tuple, list)) or len(rows) != 2 or not all(
+            isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in rows):
+        raise ValueError(f"got {rows!r}; {expected}")
+    y0, y1 = int(rows[0]), int(rows[1])
+    if not 0 <= y0 < y1 <= height:
+        raise ValueError(f"got ({y0}, {y1}); {expected}")
+    return y0, y1
+
+
+def _times_matrix(v: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``v @ m.T`` for vectors v (..., 3) and a matrix m (K, 3), summed in a fixed order for every vector.
+    A matrix product (BLAS) rounds a row differently by its place in the array and the array's size; this
+    way a pixel's value does not depend on the other pixels, so that a band of rows gives exactly the full
+    image's values."""
+    return v[..., 0:1] * m[:, 0] + v[..., 1:2] * m[:, 1] + v[..., 2:3] * m[:, 2]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -796,7 +846,8 @@ def _read_image(path: Path, key: str, width: int, height: int, *, channels: str 
 
 @dataclasses.dataclass(frozen=True)
 class PixelGeometry:
-    """Per-pixel world-space geometry, flattened in row-major order (P = height * width pixels).
+    """Per-pixel world-space geometry, flattened in row-major order (P = height * width pixels, or the
+    pixels of a band of rows: see :func:`compute_geometry`).
 
     hit (P,): the pixel's centre ray hits the front of the sample; position, normal, tangent,
     bitangent, wo (P, 3): hit point, shading frame (n, t, b = n x t) and the unit direction from
@@ -831,8 +882,10 @@ def _tangent_from_axis(axis: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.where(length > 1e-6, c / np.where(length > 0, length, 1.0), fallback)
 
 
-def camera_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-    """(origins (P, 3), unit directions (P, 3)) of the pixel-centre rays, row-major, row 0 on top.
+def camera_rays(camera: Camera, rows: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(origins (P, 3), unit directions (P, 3)) of the pixel-centre rays, row-major, row 0 on top: of every
+    row, or of rows y0 .. y1 - 1 for ``rows=(y0, y1)`` (then P = (y1 - y0) * W; ValueError unless
+    0 <= y0 < y1 <= H).
 
     Camera basis: forward f = normalize(look_at - position), right r = normalize(f x up),
     true up u = r x f. Pixel (column i, row j) has offsets sx = i + 0.5 - W/2, sy = H/2 - (j + 0.5)
@@ -844,7 +897,8 @@ def camera_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     r = _normalize(np.cross(f, np.asarray(camera.up, dtype=np.float64)))
     u = np.cross(r, f)
     w, h = camera.width, camera.height
-    jj, ii = np.meshgrid(np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
+    y0, y1 = _row_range(h, rows)
+    jj, ii = np.meshgrid(np.arange(y0, y1, dtype=np.float64), np.arange(w, dtype=np.float64), indexing="ij")
     sx = (ii + 0.5 - 0.5 * w).reshape(-1, 1)
     sy = (0.5 * h - (jj + 0.5)).reshape(-1, 1)
     if camera.type == "orthographic":
@@ -858,8 +912,10 @@ def camera_rays(camera: Camera) -> tuple[np.ndarray, np.ndarray]:
     return origins, dirs
 
 
-def compute_geometry(camera: Camera, geometry: Geometry) -> PixelGeometry:
-    """Intersect the camera's pixel-centre rays with the sample (see :func:`camera_rays`).
+def compute_geometry(camera: Camera, geometry: Geometry, rows: tuple[int, int] | None = None) -> PixelGeometry:
+    """Intersect the camera's pixel-centre rays with the sample (see :func:`camera_rays`): at every pixel,
+    or at the pixels of image rows y0 .. y1 - 1 for ``rows=(y0, y1)`` (only those rows of the maps are
+    read); a pixel's geometry is the same either way.
 
     sphere: nearest intersection in front of the camera with a discriminant > 0 (rays tangent to
     the sphere, or starting inside it, miss); n = (x - c)/R, t = normalize(cross(tangent_axis, n)).
@@ -870,7 +926,7 @@ def compute_geometry(camera: Camera, geometry: Geometry) -> PixelGeometry:
     against n (default axis (0, 1, 0) as for the sphere where absent or degenerate).
     In every case b = cross(n, t).
     """
-    origins, dirs = camera_rays(camera)
+    origins, dirs = camera_rays(camera, rows)
     p = origins.shape[0]
     if isinstance(geometry, SphereGeometry):
         c = np.asarray(geometry.center)
@@ -886,9 +942,9 @@ def compute_geometry(camera: Camera, geometry: Geometry) -> PixelGeometry:
         wo = -dirs
     elif isinstance(geometry, PlaneGeometry):
         n0 = np.asarray(geometry.normal)
-        denom = dirs @ n0
+        denom = _times_matrix(dirs, n0[None])[:, 0]
         safe = np.where(denom < 0, denom, -1.0)
-        t_hit = ((np.asarray(geometry.point) - origins) @ n0) / safe
+        t_hit = _times_matrix(np.asarray(geometry.point) - origins, n0[None])[:, 0] / safe
         hit = (denom < 0) & (t_hit > 0)
         x = origins + np.where(hit, t_hit, 0.0)[:, None] * dirs
         n = np.broadcast_to(n0, (p, 3)).copy()
@@ -896,8 +952,8 @@ def compute_geometry(camera: Camera, geometry: Geometry) -> PixelGeometry:
         wo = -dirs
     elif isinstance(geometry, MapsGeometry):
         w, h = camera.width, camera.height
-        pos_img, _, _ = _read_image(geometry.position, "geometry.position", w, h, channels="xyz")
-        nrm_img, _, _ = _read_image(geometry.normal, "geometry.normal", w, h, channels="xyz")
+        pos_img, _, _ = _read_image(geometry.position, "geometry.position", w, h, channels="xyz", rows=rows)
+        nrm_img, _, _ = _read_image(geometry.normal, "geometry.normal", w, h, channels="xyz", rows=rows)
         x = pos_img.reshape(p, 3)
         n_raw = nrm_img.reshape(p, 3)
         ok = np.isfinite(x).all(-1) & np.isfinite(n_raw).all(-1) & (np.linalg.norm(
@@ -911,7 +967,7 @@ def compute_geometry(camera: Camera, geometry: Geometry) -> PixelGeometry:
         hit = ok & (np.sum(n * wo, -1) > 0)
         default_t = _tangent_from_axis(np.array([0.0, 1.0, 0.0]), n)
         if geometry.tangent is not None:
-            tan_img, _, _ = _read_image(geometry.tangent, "geometry.tangent", w, h, channels="xyz")
+            tan_img, _, _ = _read_image(geometry.tangent, "geometry.tangent", w, h, channels="xyz", rows=rows)
             t_raw = tan_img.reshape(p, 3)
             t_raw = np.where(np.isfinite(t_raw), t_raw, 0.0)
             t_proj = t_raw - np.sum(t_raw * n, -1, keepdims=True) * n
@@ -1024,22 +1080,27 @@ def _available_memory() -> int | None:
     return None
 
 
-def capture_bytes(desc: CaptureDescription) -> int:
+def capture_bytes(desc: CaptureDescription, rows: tuple[int, int] | None = None) -> int:
     """An upper estimate of the memory :func:`load_capture` needs: the per-pixel geometry and one image's
-    working arrays, and every (pixel, image) sample twice (its parts and their concatenation)."""
-    p = desc.camera.width * desc.camera.height
+    working arrays, and every (pixel, image) sample twice (its parts and their concatenation); for the pixels
+    of image rows y0 .. y1 - 1 only with ``rows=(y0, y1)``."""
+    y0, y1 = _row_range(desc.camera.height, rows)
+    p = desc.camera.width * (y1 - y0)
     n_l = max([1] + [len(e.lights) for e in desc.images])
     per_sample = 8 * (3 + 3 * n_l + 3 * n_l + 1 + 3 + 3) + 4 * (2 + n_l)
     return p * (8 * 3 * 8 + 8 * 3 * 6) + 2 * p * len(desc.images) * per_sample
 
 
-def _check_memory(desc: CaptureDescription) -> None:
-    need, have = capture_bytes(desc), _available_memory()
+def _check_memory(desc: CaptureDescription, rows: tuple[int, int] | None = None) -> None:
+    need, have = capture_bytes(desc, rows), _available_memory()
     if have is not None and need > have:
         cam = desc.camera
-        raise CaptureError(desc.json_path, "images", f"{len(desc.images)} images of {cam.width} x {cam.height} "
+        y0, y1 = _row_range(cam.height, rows)
+        band = "" if rows is None else f"rows {y0} .. {y1 - 1} of "
+        raise CaptureError(desc.json_path, "images", f"{band}{len(desc.images)} images of {cam.width} x {cam.height} "
                            f"pixels need about {need / 2**30:.1f} GiB to load, more than the {have / 2**30:.1f} GiB "
-                           "available; expected fewer or smaller images")
+                           "available; expected fewer or smaller images" + ("" if rows is None else
+                                                                             " or a smaller band of rows"))
 
 
 def check_range(samples: "Samples", dtype) -> None:
@@ -1063,13 +1124,13 @@ def _pixel_values(values: np.ndarray, half_step: float, space: str, m: np.ndarra
     ``srgb_texture``, and the code values' rounding decoded at each value and carried through the matrix by its
     absolute values (see the module docstring)."""
     lin = srgb_eotf(values) if space == "srgb_texture" else values
-    obs = lin @ m.T
+    obs = _times_matrix(lin, m)
     if half_step <= 0:
         return lin, obs, np.zeros_like(obs)
     lo, hi = np.clip(values - half_step, 0.0, None), values + half_step
     if space == "srgb_texture":
         lo, hi = srgb_eotf(lo), srgb_eotf(hi)
-    return lin, obs, np.maximum(hi - lin, lin - lo) @ np.abs(m).T
+    return lin, obs, _times_matrix(np.maximum(hi - lin, lin - lo), np.abs(m))
 
 
 def _lights(desc: CaptureDescription, k: int, geom: PixelGeometry, idx: np.ndarray, n_l: int, m: np.ndarray):
@@ -1086,7 +1147,7 @@ def _lights(desc: CaptureDescription, k: int, geom: PixelGeometry, idx: np.ndarr
     for l_idx, light in enumerate(entry.lights):
         wi_world, e = light_at(light, x)
         wi_l = frame.to_local(wi_world)
-        e_acescg = (e @ m.T) * entry.exposure
+        e_acescg = _times_matrix(e, m) * entry.exposure
         if not np.isfinite(e_acescg).all():
             raise CaptureError(desc.json_path, f"images[{k}].lights[{l_idx}]", "exposure x illuminance "
                                "overflows a float64; expected a product below 1e300")

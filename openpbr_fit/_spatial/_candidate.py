@@ -25,6 +25,7 @@ from .._fit._starts import Estimates, free_for, layer_values, started
 from .._fit._structure import Key
 from .._parameters import defaults
 from .._reparam import as_python
+from ._devices import Devices
 from ._layout import Texels
 from ._params import TexelPartition
 from ._solver import SpatialSolution, SpatialSolver, Tiles
@@ -225,7 +226,8 @@ def _set_up(values, mapped, free, texels: Texels, solver: SpatialSolver, normals
     begin = started(values, free)
     partition = TexelPartition.create(begin, mapped, free, normals)
     structure = structure_of(begin).with_masking(masking)
-    return partition, structure, Tiles(texels, partition, structure, solver.tile, dtype), begin
+    tiles = Tiles(texels, partition, structure, solver.tile, dtype, Devices.of(solver.devices))
+    return partition, structure, tiles, begin
 
 
 def _best_on_grid(layers: Sequence[str], partition: TexelPartition, values: Mapping[str, Any], free: Sequence[str],
@@ -249,5 +251,5 @@ def _best_on_grid(layers: Sequence[str], partition: TexelPartition, values: Mapp
 
 def heldout_costs(fit: CandidateFit, heldout: Texels, solver: SpatialSolver) -> np.ndarray:
     """Each texel's ½‖r_t‖² over its held-out slots at the fit's unknowns (the same texels, their other images)."""
-    tiles = Tiles(heldout, fit.partition, fit.structure, solver.tile, fit.tiles.dtype)
+    tiles = Tiles(heldout, fit.partition, fit.structure, solver.tile, fit.tiles.dtype, fit.tiles.devices)
     return solver.costs(tiles, fit.solution.p, fit.solution.q)

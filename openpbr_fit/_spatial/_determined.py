@@ -28,7 +28,6 @@ from .._fit._uncertainty import covariance, parameter_width
 from .._parameters import PARAMETERS
 from .._reparam import to_constrained, to_unconstrained, u_limits
 from ._params import TexelPartition
-from ._problem import range_changes
 
 __all__ = ["Undetermined", "undetermined", "shared_inverse", "texel_inverses", "range_scan", "probes_of"]
 
@@ -85,7 +84,7 @@ def range_scan(tiles, p: np.ndarray, q: np.ndarray, probes: np.ndarray, masks: n
     qd = device_array(q, tiles.dtype)
     pr, mk = device_array(probes, tiles.dtype), jnp.asarray(masks)
     for rows in tiles.cut(np.arange(n)):
-        o = range_changes(tiles.problem(rows), device_array(tiles.pad(p[rows], n), tiles.dtype), qd, pr, mk)
+        o = tiles.devices.range_changes(tiles.problem(rows), tiles.padded(p[rows]), qd, pr, mk)
         out[rows] = np.asarray(o, dtype=float)[:len(rows)]
     return out
 

@@ -11,9 +11,11 @@ The kernels here work on a tile of texels of one shape:
 * :func:`bordered_terms`: each texel's share of the Schur complement of the texel blocks,
   S = Σ (B_tᵀB_t - B_tᵀA_t (A_tᵀA_t)⁻¹ A_tᵀB_t) and b = Σ (B_tᵀr_t - B_tᵀA_t (A_tᵀA_t)⁻¹ A_tᵀr_t), and the
   texels' sensitivities dp_t/dq = -(A_tᵀA_t)⁻¹ A_tᵀB_t;
-* :func:`texel_costs`: ½‖r_t‖² of every texel (the steps' executable, with no step);
 * :func:`range_changes`: each texel's largest change of a residual when a parameter is moved across its range
   (the undetermined test, :mod:`._determined`).
+
+Each kernel is a plain function (``*_of``) and its compiled form; :mod:`._devices` runs the plain ones on a share
+of the tile per device.
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ from .._bsdf import Structure
 from .._texels import texel_prediction
 from ._params import TexelPartition
 
-__all__ = ["TexelProblem", "TexelSteps", "Bordered", "texel_steps", "bordered_terms", "texel_costs", "range_changes", "JITTER"]
+__all__ = ["TexelProblem", "TexelSteps", "Bordered", "texel_steps", "bordered_terms", "range_changes",
+           "texel_steps_of", "bordered_terms_of", "range_changes_of", "JITTER"]
 
 JITTER = 1e-9
 """Added to the diagonal of every texel block (relative to its trace) so that an undetermined direction (a
@@ -83,8 +86,7 @@ def _solve_damped(h, g, damping):
     return -jnp.linalg.solve(a, g[..., None])[..., 0]
 
 
-@cached_jit
-def texel_steps(problem: TexelProblem, p, q, damping, converged, steps, rtol: float) -> TexelSteps:
+def texel_steps_of(problem: TexelProblem, p, q, damping, converged, steps, rtol: float) -> TexelSteps:
     """``steps`` (traced: 0 gives the costs at p from the same executable) Levenberg-Marquardt steps on every
     texel's p at fixed q (see the module).  A texel converges when an accepted step lowers its cost by less than
     ``rtol`` of it, or the Gauss-Newton model promises less (or its cost is 0); it then keeps its p."""
@@ -149,8 +151,7 @@ class Bordered(NamedTuple):
     """This tile's share of Σ B_tᵀB_t (Q, Q)."""
 
 
-@cached_jit
-def bordered_terms(problem: TexelProblem, p, q) -> Bordered:
+def bordered_terms_of(problem: TexelProblem, p, q) -> Bordered:
     """Each texel's terms of the bordered normal equations at (p, q) (see the module)."""
     rows = jnp.arange(p.shape[0])
     n_p = p.shape[1]
@@ -182,14 +183,11 @@ def bordered_terms(problem: TexelProblem, p, q) -> Bordered:
                     gq, jnp.diagonal(reduced, axis1=-2, axis2=-1), h, c, gp, jnp.sum(bb, axis=0))
 
 
-def texel_costs(problem: TexelProblem, p, q, rtol: float):
-    """½‖r_t‖² of every texel of the tile (B,): :func:`texel_steps` with no step (its executable)."""
-    zero = jnp.zeros(p.shape[0], p.dtype)
-    return texel_steps(problem, p, q, zero, jnp.zeros(p.shape[0], bool), jnp.asarray(0, jnp.int32), rtol).cost
+texel_steps = cached_jit(texel_steps_of)
+bordered_terms = cached_jit(bordered_terms_of)
 
 
-@cached_jit
-def range_changes(problem: TexelProblem, p, q, probes, masks):
+def range_changes_of(problem: TexelProblem, p, q, probes, masks):
     """Each texel's largest change of any of its residuals (B, J) when the entries ``masks[j]`` (J, P + Q) of
     its unknowns (p_t, q) are set to ``probes[j, k]`` (J, K, P + Q), the largest over the K probes."""
     rows = jnp.arange(p.shape[0])
@@ -206,3 +204,6 @@ def range_changes(problem: TexelProblem, p, q, probes, masks):
         return jax.vmap(lambda pr, m: jnp.max(jax.vmap(change, in_axes=(0, None))(pr, m)))(probes, masks)
 
     return jax.vmap(texel)(p, rows)
+
+
+range_changes = cached_jit(range_changes_of)

@@ -23,19 +23,23 @@ import numpy as np
 
 from .._aot import device_array
 from .._bsdf import Structure
+from ._devices import Devices
 from ._layout import Texels
 from ._params import TexelPartition
-from ._problem import TexelProblem, bordered_terms, texel_costs, texel_steps
+from ._problem import TexelProblem
 
 __all__ = ["SpatialSolver", "SpatialSolution", "Tiles"]
 
 
 class Tiles:
-    """The texels' arrays cut into tiles of one shape on the device (the last one padded with weight 0)."""
+    """The texels' arrays cut into tiles of one shape on the devices (the last one padded with weight 0); each
+    tile's texels spread over ``devices`` (:mod:`._devices`: the size then a multiple of their number)."""
 
-    def __init__(self, texels: Texels, partition: TexelPartition, structure: Structure, size: int, dtype):
+    def __init__(self, texels: Texels, partition: TexelPartition, structure: Structure, size: int, dtype,
+                 devices: Optional[Devices] = None):
         self.texels, self.partition, self.structure, self.dtype = texels, partition, structure, dtype
-        self.size = max(1, min(size, texels.count))
+        self.devices = devices if devices is not None else Devices.of(1)
+        self.size = self.devices.tile_size(max(1, min(size, texels.count)))
         lo, hi = partition.p_box()
         self.p_lo, self.p_hi = device_array(lo, dtype), device_array(hi, dtype)
 
@@ -44,7 +48,7 @@ class Tiles:
         sub = Tiles.__new__(Tiles)
         sub.texels, sub.partition, sub.structure, sub.dtype = self.texels.subset(rows), self.partition, \
             self.structure, self.dtype
-        sub.size, sub.p_lo, sub.p_hi = self.size, self.p_lo, self.p_hi
+        sub.size, sub.p_lo, sub.p_hi, sub.devices = self.size, self.p_lo, self.p_hi, self.devices
         return sub
 
     def with_prior(self, target: np.ndarray, weight: np.ndarray) -> "Tiles":
@@ -63,14 +67,18 @@ class Tiles:
                 if name in a:
                     a[name] = a[name].copy()
                     a[name][len(rows):] = 0.0
-        arrays = {k: device_array(v, self.dtype) for k, v in a.items()}
+        arrays = {k: self.devices.texel_array(v, self.dtype) for k, v in a.items()}
         return TexelProblem(self.partition, self.structure, p_lo=self.p_lo, p_hi=self.p_hi, **arrays)
 
-    def pad(self, x: np.ndarray, n: int) -> np.ndarray:
+    def pad(self, x: np.ndarray) -> np.ndarray:
         """Rows ``x`` padded to ``size`` with copies of its first row."""
         if len(x) == self.size:
             return x
         return np.concatenate([x, np.repeat(x[:1], self.size - len(x), axis=0)], axis=0)
+
+    def padded(self, x: np.ndarray, dtype=None):
+        """Rows ``x`` (one per texel of a tile) padded to ``size``, on the tile's devices."""
+        return self.devices.texel_array(self.pad(np.asarray(x)), self.dtype if dtype is None else dtype)
 
     def cut(self, rows: np.ndarray) -> List[np.ndarray]:
         return [rows[i:i + self.size] for i in range(0, len(rows), self.size)]
@@ -119,6 +127,8 @@ class SpatialSolver:
     tile: int = 1024
     """Texels per tile (the kernels' batch; memory is one tile's Jacobian).  The search's subset has as many
     texels, so the whole capture's fit reuses the executables its subset compiled."""
+    devices: Optional[int] = None
+    """How many of this process's devices each tile is spread over (:mod:`._devices`; None: all of them)."""
     block: int = 4
     """Texel steps per call between compactions."""
     max_steps: int = 60
@@ -164,9 +174,8 @@ class SpatialSolver:
             outs = []
             for sel in tiles.cut(active):
                 prob = tiles.problem(lanes[sel])
-                outs.append((sel, texel_steps(prob, device_array(tiles.pad(p[sel], n), tiles.dtype), qd,
-                                              device_array(tiles.pad(lam[sel], n), tiles.dtype),
-                                              device_array(tiles.pad(conv[sel], n), bool), block, self.rtol)))
+                outs.append((sel, tiles.devices.texel_steps(prob, tiles.padded(p[sel]), qd, tiles.padded(lam[sel]),
+                                                            tiles.padded(conv[sel], bool), block, self.rtol)))
             for sel, out in outs:  # (dispatched, then read)
                 k = len(sel)
                 p[sel] = np.asarray(out.p, dtype=float)[:k]
@@ -206,7 +215,7 @@ class SpatialSolver:
         residual and Jacobian are 0, so it adds nothing to the sums)."""
         n = len(p)
         qd = device_array(q, tiles.dtype)
-        outs = [(rows, bordered_terms(tiles.problem(rows), device_array(tiles.pad(p[rows], n), tiles.dtype), qd))
+        outs = [(rows, tiles.devices.bordered_terms(tiles.problem(rows), tiles.padded(p[rows]), qd))
                 for rows in tiles.cut(np.arange(n))]
         per = {name: [] for name in Normal.PER_TEXEL}
         summed = {name: 0.0 for name in Normal.SUMMED}
@@ -293,8 +302,7 @@ class SpatialSolver:
     def costs(self, tiles: Tiles, p: np.ndarray, q: np.ndarray) -> np.ndarray:
         n = len(p)
         qd = device_array(q, tiles.dtype)
-        outs = [(rows, texel_costs(tiles.problem(rows), device_array(tiles.pad(p[rows], n), tiles.dtype), qd,
-                                   self.rtol))
+        outs = [(rows, tiles.devices.texel_costs(tiles.problem(rows), tiles.padded(p[rows]), qd, self.rtol))
                 for rows in tiles.cut(np.arange(n))]
         cost = np.zeros(n)
         for rows, o in outs:
