@@ -1097,10 +1097,10 @@ def _check_memory(desc: CaptureDescription, rows: tuple[int, int] | None = None)
         cam = desc.camera
         y0, y1 = _row_range(cam.height, rows)
         band = "" if rows is None else f"rows {y0} .. {y1 - 1} of "
+        fewer = "fewer or smaller images" + ("" if rows is None else ", or a smaller band of rows")
         raise CaptureError(desc.json_path, "images", f"{band}{len(desc.images)} images of {cam.width} x {cam.height} "
                            f"pixels need about {need / 2**30:.1f} GiB to load, more than the {have / 2**30:.1f} GiB "
-                           "available; expected fewer or smaller images" + ("" if rows is None else
-                                                                             " or a smaller band of rows"))
+                           f"available; expected {fewer}")
 
 
 def check_range(samples: "Samples", dtype) -> None:
@@ -1157,7 +1157,7 @@ def _lights(desc: CaptureDescription, k: int, geom: PixelGeometry, idx: np.ndarr
     return wi, ill, lig
 
 
-def load_capture(folder: Union[str, os.PathLike]) -> Samples:
+def load_capture(folder: Union[str, os.PathLike], rows: tuple[int, int] | None = None) -> Samples:
     """Read a capture folder into :class:`Samples` (see the module docstring for the layout).
 
     Per image k and pixel: drop (and count) pixels whose ray misses, masked pixels (mask value 0),
@@ -1165,20 +1165,31 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
     in some channel). Pixel values are decoded (``srgb_texture``) and converted to ACEScg, and so
     are the light colours. Raises :class:`CaptureError` on any invalid input, including a capture
     where no light reaches any used pixel.
+
+    ``rows=(y0, y1)`` (0 <= y0 < y1 <= camera.height) reads only image rows y0 .. y1 - 1: the samples
+    are the full load's samples at those pixels (same order, global ``pixel`` indices, full-size
+    ``meta``), the drop counts are the band's, and a band with no usable or lit pixel gives zero
+    samples (the whole capture's checks and warnings are left out; see the module docstring).
     """
     desc = read_capture_description(folder)
     cam = desc.camera
     w, h = cam.width, cam.height
+    try:
+        y0, y1 = _row_range(h, rows)
+    except ValueError as exc:
+        raise CaptureError(desc.json_path, "rows", str(exc)) from None
+    whole = rows is None  # else a band: only the band's rows are read
+    band = None if whole else (y0, y1)
     space = desc.canonical_color_space
     m = rgb_to_acescg_matrix(space)
     _check_headers(desc)  # every image's size, before any per-pixel array is built
-    _check_memory(desc)
-    geom = compute_geometry(cam, desc.geometry)
-    p = w * h
+    _check_memory(desc, band)
+    geom = compute_geometry(cam, desc.geometry, band)
+    p = w * (y1 - y0)
 
     mask_ok = np.ones(p, dtype=bool)
     if desc.mask is not None:
-        mvals, _, _ = _read_image(desc.mask, "mask", w, h, channels="one")
+        mvals, _, _ = _read_image(desc.mask, "mask", w, h, channels="one", rows=band)
         mvals = mvals.reshape(p)
         if not np.isfinite(mvals).all():
             raise CaptureError(desc.mask, "mask", "mask has non-finite values; expected 0 (ignore) or non-zero (use)")
@@ -1194,11 +1205,11 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
     unlit_images: list[int] = []
     for k, entry in enumerate(desc.images):
         key = f"images[{k}].file"
-        values, clipped, half_step = _read_image(entry.path, key, w, h, channels="rgb")
+        values, clipped, half_step = _read_image(entry.path, key, w, h, channels="rgb", rows=band)
         values = values.reshape(p, 3)
         clipped = clipped.reshape(p)
         finite = np.isfinite(values).all(-1)
-        if not finite.any():
+        if whole and not finite.any():
             raise CaptureError(entry.path, key, "every pixel is NaN or infinite; expected finite pixel values")
         drop_miss = ~geom.hit
         drop_mask = ~drop_miss & ~mask_ok
@@ -1211,8 +1222,9 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
         counts["clipped"] += int(drop_clip.sum())
         idx = np.flatnonzero(keep)
         q = idx.size
-        negative += _negative_values(values[idx], entry.path, key, "used pixel values")
-        values_used += values[idx].size
+        if whole:  # (a band's share of negative values is not the image's)
+            negative += _negative_values(values[idx], entry.path, key, "used pixel values")
+            values_used += values[idx].size
         lin, obs, quantum = _pixel_values(values[idx], half_step, space, m)
         wi, ill, lig = _lights(desc, k, geom, idx, n_l, m)
         image_lit = bool((ill > 0).any())
@@ -1226,26 +1238,28 @@ def load_capture(folder: Union[str, os.PathLike]) -> Samples:
         parts["exp"].append(np.full(q, entry.exposure))
         parts["obs"].append(obs)
         parts["qua"].append(quantum)
-        parts["pix"].append(idx.astype(np.int32))
+        parts["pix"].append((idx + y0 * w).astype(np.int32))  # flat index in the full image
         parts["img"].append(np.full(q, k, dtype=np.int32))
         parts["lig"].append(lig)
 
     total = sum(a.shape[0] for a in parts["wo"])
-    if total == 0:
-        raise CaptureError(desc.json_path, "geometry", f"no usable pixel: dropped {counts} (miss = the camera "
-                           "rays miss the sample or hit it from behind); expected the sample in view")
-    if not any_lit:
-        raise CaptureError(desc.json_path, "images", "no light reaches the visible surface: at every used "
-                           "pixel every light is below the horizon (n . wi <= 0) or has zero illuminance; "
-                           "expected light directions from the surface towards the light that face the camera side")
-    if not any_signal:
-        raise CaptureError(desc.json_path, "images", "no lit pixel has a positive value (the images are black "
-                           "or negative where the lights reach the sample); expected a measurement")
-    for k in unlit_images:
-        warnings.warn(f"{desc.json_path}: images[{k}]: no light of this image reaches a used pixel "
-                      "(all below the horizon or zero); light directions point from the surface "
-                      "towards the light", CaptureWarning, stacklevel=2)
-    _warn_negative(desc.folder, negative, values_used, "used pixel values")
+    if whole:  # the whole capture's checks: a band may legitimately hold no usable or lit pixel
+        if total == 0:
+            raise CaptureError(desc.json_path, "geometry", f"no usable pixel: dropped {counts} (miss = the camera "
+                               "rays miss the sample or hit it from behind); expected the sample in view")
+        if not any_lit:
+            raise CaptureError(desc.json_path, "images", "no light reaches the visible surface: at every used "
+                               "pixel every light is below the horizon (n . wi <= 0) or has zero illuminance; "
+                               "expected light directions from the surface towards the light that face the camera "
+                               "side")
+        if not any_signal:
+            raise CaptureError(desc.json_path, "images", "no lit pixel has a positive value (the images are black "
+                               "or negative where the lights reach the sample); expected a measurement")
+        for k in unlit_images:
+            warnings.warn(f"{desc.json_path}: images[{k}]: no light of this image reaches a used pixel "
+                          "(all below the horizon or zero); light directions point from the surface "
+                          "towards the light", CaptureWarning, stacklevel=2)
+        _warn_negative(desc.folder, negative, values_used, "used pixel values")
     cat = {k: np.concatenate(v, axis=0) for k, v in parts.items()}
     wo_l = cat["wo"]
     # renormalise (numerical hygiene; the frames are orthonormal)
