@@ -130,7 +130,7 @@ def setup(origin: int, size: int) -> Setup:
     q = np.asarray(part.shared.pack(shared), dtype=float)
     begin = started(fit.values, part.shared.free)
     truth = {n: gt.maps[n].reshape((-1,) + gt.maps[n].shape[2:])[texels.index] for n in (*part.mapped, NORMAL_MAP)}
-    return Setup(fit.tiles, q, texel_starts(part, key, starts, begin), truth)
+    return Setup(fit.parts.single(), q, texel_starts(part, key, starts, begin), truth)
 
 
 def accurate(s: Setup, p: np.ndarray) -> float:

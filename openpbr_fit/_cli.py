@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import signal
 import sys
@@ -91,8 +92,9 @@ def _cmd_fit(args) -> int:
 
     if args.maps:
         return _cmd_fit_maps(args)
-    given = [flag for flag, name in (("--fit-normals/--keep-normals", "fit_normals"), ("--smooth", "smooth"))
-             if getattr(args, name) is not None]
+    given = [flag for flag, name in (("--fit-normals/--keep-normals", "fit_normals"), ("--smooth", "smooth"),
+                                     ("--memory-budget", "memory_budget"), ("--distributed", "distributed"))
+             if getattr(args, name) not in (None, False)]
     if given:
         raise ValueError(f"{', '.join(given)}: only with --maps OUTDIR (texture maps)")
     if not args.output:
@@ -155,21 +157,28 @@ def _cmd_fit_maps(args) -> int:
     from ._maps import MAPS_FOLDER, fill_folder, is_maps_folder
     from ._progress import Bar
     from ._spatial import Smoothing, fit_maps
+    from ._spatial._bands import parse_bytes
+    from ._spatial._distributed import initialise
 
     given = [name for name in MAPS_ONLY if getattr(args, name) not in (None, False, [], ())
              and getattr(args, name) != args.fit_parser.get_default(name)]
     if given:
         flags = ", ".join("--" + n.replace("_", "-") if n != "output" else "-o" for n in given)
         raise ValueError(f"{flags}: not used with --maps (the maps folder holds material.json and material.mtlx)")
+    # --distributed: every process fits its share of the rows; process 0 alone stages and writes the outputs
+    # (jax.distributed starts before anything computes with JAX)
+    collective = initialise() if args.distributed else None
     smooth = _parse_smooth(args.smooth)
     if smooth is not None:
         Smoothing(smooth)  # (a bad name or value fails before anything is staged)
+    memory = parse_bytes(args.memory_budget) if args.memory_budget is not None else None
     inputs = input_files(args.folder)
-    with Outputs(force=args.force, inputs=inputs) as out:
-        staged = out.folder(args.maps, "--maps", is_maps_folder, MAPS_FOLDER)
+    lead = collective is None or collective.lead
+    with (Outputs(force=args.force, inputs=inputs) if lead else contextlib.nullcontext()) as out:
+        staged = out.folder(args.maps, "--maps", is_maps_folder, MAPS_FOLDER) if lead else None
         if not (args.no_cache or cache_disabled_by_environment()):
             enable_compilation_cache()
-        bar = Bar() if not args.quiet else None
+        bar = Bar() if not args.quiet and lead else None
         t0 = time.perf_counter()
 
         def log(line):
@@ -186,13 +195,16 @@ def _cmd_fit_maps(args) -> int:
         normals = None if args.fit_normals is None else args.fit_normals
         result = fit_maps(args.folder, structure=args.structure, normals=normals, freeze=_parse_freeze(args.freeze),
                           smooth=smooth, dtype=args.dtype, weight_floor=args.weight_floor, masking=args.masking,
-                          progress=progress, log=log)
+                          memory=memory, collective=collective, progress=progress, log=log)
         if bar is not None:
             bar.close()
-        fill_folder(result.material, staged)
-        _check_interrupted()
-        out.commit()
-    if not args.quiet:
+        if lead:
+            fill_folder(result.material, staged)
+            _check_interrupted()
+            out.commit()
+    if collective is not None:
+        collective.barrier("openpbr-fit maps written")  # (the others end once process 0 has written)
+    if not args.quiet and lead:
         print(f"{result.structure}: maps of {', '.join(result.material.maps)}; relative RMSE "
               f"{result.metrics['relative_rmse']:.3g} in {result.wall_time:.1f} s", file=sys.stderr)
         for w in result.warnings:
@@ -268,6 +280,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --maps: a smoothness prior (not the default): neighbouring texels' values differ by "
                         "about TAU (every map and the normal's slopes), or NAME=TAU per map (geometry_normal for "
                         "the slopes), repeated")
+    p.add_argument("--memory-budget", metavar="SIZE",
+                   help="with --maps: the memory the fit may use, e.g. 4G (default: half the memory available); a "
+                        "capture too large for it is read in bands of image rows, again on every pass")
+    p.add_argument("--distributed", action="store_true",
+                   help="with --maps: one of several processes (hosts) that fit the capture together, each its "
+                        "share of the rows (jax.distributed from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and "
+                        "JAX_PROCESS_ID, or Slurm / Open MPI); process 0 writes the maps")
     p.add_argument("--mtlx", help="also write the material as MaterialX")
     p.add_argument("--report", metavar="DIR", help="write measured/fitted/error PNGs per image (a table or MERL file: measured and fitted slices "
                         "in theta_h, and spheres under three lights) and cost against time")

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
+from types import SimpleNamespace
 from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Tuple, Union
 
 import jax
@@ -36,15 +38,17 @@ from .._reparam import as_python, to_constrained
 from ._candidate import (DEFAULT_MAPS, CandidateFit, SpatialKey, TexelStarts, heldout_costs, shared_free,
                          solve_candidate, solve_split)
 from ._determined import Undetermined, shared_inverse, texel_inverses, undetermined
+from ._bands import MemoryBudget, TexelBands
+from ._distributed import LOCAL, Collective
 from ._layout import Texels, texels_of
 from ._search import SEARCH_LAYERS, SpatialSearch
 from ._select import Evidence, MapTest, noise_variance, score, wald
 from ._smooth import Smoothing
-from ._solver import Normal, SpatialSolver
+from ._solver import SpatialSolver
 from ._starts import highlight_normals, photometric_stereo
 
 __all__ = ["fit_maps", "MapsResult", "MapsConfig", "SpatialKey", "SpatialSearch", "SpatialSolver", "MapTest",
-           "Evidence", "Smoothing", "SEARCH_LAYERS", "DEFAULT_MAPS"]
+           "Evidence", "Smoothing", "MemoryBudget", "Collective", "SEARCH_LAYERS", "DEFAULT_MAPS"]
 
 
 @dataclass(frozen=True)
@@ -119,6 +123,7 @@ def _starts(texels: Texels) -> TexelStarts:
 def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, freeze: Optional[Mapping] = None,
              smooth: Union[None, float, Mapping[str, float], Smoothing] = None, dtype: str = "float32",
              weight_floor: float = 0.01, masking: str = "separable",
+             memory: Union[None, int, MemoryBudget] = None, collective: Optional[Collective] = None,
              progress: Optional[Callable[[str, int, int], None]] = None, log: Optional[Callable[[str], None]] = None,
              config: Optional[MapsConfig] = None) -> MapsResult:
     """Fit a spatially varying OpenPBR material to a capture (a folder or its :class:`~openpbr_fit.Samples`).
@@ -130,25 +135,37 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
     * ``freeze``: ``{name: value}`` shared values held fixed.
     * ``smooth``: a smoothness prior on the maps (:mod:`._smooth`; not the default): the expected difference
       between neighbouring texels' values, one for every map and the normal's slopes, or ``{name: τ}``.
+    * ``memory``: the memory budget in bytes (or a :class:`MemoryBudget`; default half the memory available): a
+      capture folder is read in bands of rows that fit it, kept where they all do, and read again on every pass
+      where they do not (:mod:`._bands`).
+    * ``collective``: the processes that share the fit (:func:`._distributed.initialise`): each fits its share of
+      a capture folder's rows, and every process returns the whole result.
     * ``progress(stage, done, total)``: called as texels converge; ``log(line)``: the search's lines.
     """
     t0 = time.perf_counter()
     cfg = config if config is not None else MapsConfig()
     say = log or (lambda line: None)
-    samples = data if isinstance(data, Samples) else load_samples(data)
+    every = collective if collective is not None else LOCAL
     fixed = {k: check_value(k, v, where="freeze (--freeze)") for k, v in (freeze or {}).items()}
     smoothing = smooth if isinstance(smooth, Smoothing) or smooth is None else Smoothing(smooth)
+    budget = memory if isinstance(memory, MemoryBudget) else MemoryBudget(memory)
+    bands, path = _bands_of(data, weight_floor, budget, every, say)
+    if smoothing is not None and (len(bands) > 1 or every.count > 1):
+        raise ValueError(f"--smooth: the smoothness prior needs every texel in one process's memory; this capture "
+                         f"is fitted in {len(bands)} bands over {every.count} processes (raise --memory-budget, "
+                         "or fit without --distributed)")
     if normals is None:
-        normals = not _has_normal_maps(samples)
+        normals = not _has_normal_maps(path)
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
-    texels = texels_of(samples, weight_floor)
-    held = _split_images(texels.slots, cfg.heldout_every)
-    est = estimates(samples)
+    held = _split_images(bands.slots, cfg.heldout_every)
     with jax.enable_x64(dtype == "float64"):
-        train = texels.slots_only(~held) if held.any() else texels
         rng = np.random.default_rng(cfg.seed)
-        sub = np.sort(rng.choice(texels.count, min(cfg.search.texels, texels.count), replace=False))
-        sub_train, sub_held = train.subset(sub), texels.slots_only(held).subset(sub)
+        total = bands.total_count()
+        sub = np.sort(rng.choice(total, min(cfg.search.texels, total), replace=False))
+        whole = bands.gathered(sub)  # (the subset on every image, in every process)
+        est = _estimates(whole)
+        sub_train = whole.slots_only(~held) if held.any() else whole
+        sub_held = whole.slots_only(held)
         sub_starts = _starts(sub_train)
 
         def candidate(key: SpatialKey, parent: Optional[CandidateFit] = None) -> CandidateFit:
@@ -158,7 +175,6 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
             c.heldout_cost = float(np.sum(c.heldout_texels))
             return c
 
-        whole = texels.subset(sub)  # (the subset on every image)
         whole_starts = sub_starts if not held.any() else _starts(whole)
         if structure == "auto":
             key, seen = cfg.search.run(candidate, say, cfg.significance ** 2)
@@ -176,105 +192,140 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
             if progress is not None:
                 progress("texel solves", done, total)
 
-        every_start = _starts(texels)
-        if len(sub) == texels.count:
+        if len(sub) == total and every.count == 1:
             final = first  # (the subset is every texel)
         else:
             # every texel at the subset's shared values, then a few shared steps over every texel (coarse to
             # fine: the shared steps' texel solves are the cost of a fit, and a subset determines a few values)
-            every = replace(cfg.solver, outer_steps=cfg.final_shared_steps, restarts=0)
-            final = solve_candidate(key, texels, every_start, est, every, normals, jdt, masking, fixed,
+            final_solver = replace(cfg.solver, outer_steps=cfg.final_shared_steps, restarts=0)
+            final = solve_candidate(key, bands, _starts, est, final_solver, normals, jdt, masking, fixed,
                                     progress=bar, shared_start=first.solution.q)
         precision = "float64" if dtype == "float64" else "float32"
-        final, decisions, found = _decide(final, texels, every_start, est, cfg, normals, precision, masking, fixed,
-                                          bar, say)
+        final, decisions, found = _decide(final, _starts, est, cfg, normals, precision, masking, fixed, bar, say)
         smoothed = None
         if smoothing is not None:
             final, smoothed = _smoothed(final, smoothing, cfg, found.sigma2)
             say(f"smoothness prior: {len(smoothed.history) - 1} sweeps, cost {smoothed.history[0]:.4g} -> "
                 f"{smoothed.history[-1]:.4g} (its prior's part {smoothed.prior_cost:.4g})")
-            found = _found(final, texels, cfg, precision)
-        maps, std, values = _maps_of(final, found)
+            found = _found(final, cfg, precision)
+        maps, std, values, coverage = _maps_of(final, found)
     rmse = float(np.sqrt(2.0 * final.cost / max(found.m, 1)))
     warnings = _undetermined_warnings(found, final.partition)
     if rmse > cfg.misfit:
         warnings.append(f"the maps do not reproduce the capture: relative RMSE {rmse:.3g} over every sample "
                         f"(> {cfg.misfit:g}); a layer or an effect the structure {key.label} lacks, or a capture "
                         f"the measurement model does not describe")
-    coverage = np.zeros(texels.shape[0] * texels.shape[1], dtype=bool)
-    coverage[texels.index] = True
-    fit = {"kind": "maps", "structure": key.label, "texels": texels.count,
-           "converged_share": float(final.solution.converged.mean()),
+    texel_count = final.parts.bands.total_count()
+    converged = final.parts.collective.total(final.solution.converged.sum()) / max(texel_count, 1)
+    fit = {"kind": "maps", "structure": key.label, "texels": texel_count, "converged_share": converged,
            "metrics": {"relative_rmse": rmse, "sigma": float(np.sqrt(found.sigma2)), "cost": final.cost,
-                       "shared_steps": final.solution.outer, "texel_steps": final.solution.steps},
+                       "shared_steps": final.solution.outer,
+                       "texel_steps": int(final.parts.collective.total(final.solution.steps))},
            "decisions": {k: e.as_dict() for k, e in decisions.items()},
            "shared_std_errors": dict(found.test.shared_std), "undetermined": _undetermined_of(found),
            "candidates": candidates, "warnings": warnings, "wall_time": time.perf_counter() - t0}
+    if every.count > 1:
+        fit["processes"] = every.count
     if smoothed is not None:
         fit["smoothing"] = {**smoothing.as_dict(), "sweeps_run": len(smoothed.history) - 1,
                             "cost_history": smoothed.history, "prior_cost": smoothed.prior_cost}
-    material = Material(values, name=_name_of(samples))
+    material = Material(values, name=Path(path).name if path else "material")
     material.fit = fit
-    return MapsResult(MaterialMaps(material, maps, coverage=coverage.reshape(texels.shape), std_errors=std, fit=fit),
-                      key.label, decisions, candidates, fit["metrics"], warnings, fit["wall_time"], texels.count,
-                      fit["converged_share"], found.test.shared_std, _undetermined_of(found))
+    return MapsResult(MaterialMaps(material, maps, coverage=coverage, std_errors=std, fit=fit),
+                      key.label, decisions, candidates, fit["metrics"], warnings, fit["wall_time"], texel_count,
+                      converged, found.test.shared_std, _undetermined_of(found))
 
 
-def _name_of(samples: Samples) -> str:
-    from pathlib import Path
+def _bands_of(data, weight_floor: float, budget: MemoryBudget, every: Collective, say) -> Tuple[TexelBands, str]:
+    """(the fit's texels, the capture's folder or ''): a capture folder in bands (:mod:`._bands`), samples in
+    memory as one band."""
+    if not isinstance(data, Samples) and Path(data).is_dir() and (Path(data) / "capture.json").is_file():
+        return TexelBands.of_capture(data, weight_floor, budget, every, say), str(data)
+    if every.count > 1:
+        raise ValueError(f"a fit over {every.count} processes reads its share of a capture folder; expected a "
+                         f"capture folder, got {data if not isinstance(data, Samples) else 'samples in memory'}")
+    samples = data if isinstance(data, Samples) else load_samples(data)
+    return TexelBands.of(texels_of(samples, weight_floor)), samples.meta.path or ""
 
-    return Path(samples.meta.path).name if samples.meta.path else "material"
+
+def _estimates(texels: Texels):
+    """The homogeneous fit's starting estimates (:func:`~openpbr_fit._fit._starts.estimates`) from the texels'
+    present samples."""
+    a, keep = texels.arrays, texels.present
+    return estimates(SimpleNamespace(observed=a["observed"][keep], illuminance=a["illuminance"][keep],
+                                     wi=a["wi"][keep], exposure=a["exposure"][keep]))
 
 
-def _has_normal_maps(samples: Samples) -> bool:
+def _has_normal_maps(path: str) -> bool:
     """Whether the capture's geometry is per-pixel maps (their normals are kept unless asked)."""
-    if samples.meta.source != "capture" or not samples.meta.path:
+    if not path or not (Path(path) / "capture.json").is_file():
         return False
     from .._capture import MapsGeometry, read_capture_description
 
-    return isinstance(read_capture_description(samples.meta.path, check_images=False).geometry, MapsGeometry)
+    return isinstance(read_capture_description(path, check_images=False).geometry, MapsGeometry)
 
 
 class _Found(NamedTuple):
-    """What a fit's standard errors and tests are computed from: its bordered normal equations (over every
-    texel, once), σ² and the number of residuals, each mapped parameter's variance per texel in its own units
-    (T, C) (the normal's: its angle's, in rad², (T, 1)), and the undetermined test (:mod:`._determined`)."""
+    """What a fit's standard errors and tests are computed from: S (the shared block of the normal equations,
+    over every texel), σ² and the number of residuals, each mapped parameter's variance per texel in its own units
+    (T, C) (the normal's: its angle's, in rad², (T, 1)), the undetermined test (:mod:`._determined`), and per
+    texel the Wald test's variances (the diagonal of each block's inverse, (T, P)) and the score test's gradients
+    and curvatures in q (T, Q)."""
 
-    eq: Normal
+    schur: np.ndarray
     sigma2: float
     m: int
     variance: Dict[str, np.ndarray]
     test: Undetermined
+    wald_variance: np.ndarray
+    shared_gradient: np.ndarray
+    shared_curvature: np.ndarray
 
 
-def _found(fit: CandidateFit, texels: Texels, cfg: MapsConfig, precision: str) -> _Found:
-    m = int(np.sum(texels.arrays["weight"] > 0))
-    sigma2 = noise_variance(fit.solution.cost, m / max(texels.count, 1) - fit.partition.p_size, cfg.significance ** 2)
-    eq = cfg.solver.bordered(fit.tiles, fit.solution.p, fit.solution.q)
+PER_TEXEL = ("block", "sensitivity", "block_inverse", "shared_gradient", "shared_curvature")
+
+
+def _found(fit: CandidateFit, cfg: MapsConfig, precision: str) -> _Found:
+    """The fit's :class:`_Found`: S summed over every part and process first (its inverse enters every texel's
+    covariance), then each part's own terms."""
+    parts, p, q = fit.parts, fit.solution.p, fit.solution.q
+    m = parts.residuals()
+    costs = parts.collective.gather(fit.solution.cost)
+    sigma2 = noise_variance(costs, m / max(len(costs), 1) - fit.partition.p_size, cfg.significance ** 2)
     rcond, loading = cfg.uncertainty.rcond(precision), cfg.uncertainty.loading
+    eq, _ = cfg.solver.sums(parts, p, q)
     inverse, unresolved = shared_inverse(eq.schur, rcond, loading)
-    blocks, texel_unresolved = texel_inverses(eq.block, rcond, loading)
-    cov = blocks + np.einsum("tpq,qr,tsr->tps", eq.sensitivity, inverse, eq.sensitivity)
-    var_u = sigma2 * np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0)
+    var_u, texel_unresolved, wald_var, gq, cq = [], [], [], [], []
+    for i in range(len(parts)):
+        e = cfg.solver.bordered(parts.tiles(i), p[parts.rows(i)], q, PER_TEXEL)
+        blocks, tu = texel_inverses(e.block, rcond, loading)
+        cov = np.diagonal(blocks, axis1=1, axis2=2) + np.einsum("tpq,qr,tpr->tp", e.sensitivity, inverse,
+                                                                 e.sensitivity)
+        var_u.append(sigma2 * np.maximum(cov, 0.0))
+        texel_unresolved.append(tu)
+        wald_var.append(np.diagonal(e.block_inverse, axis1=1, axis2=2))
+        gq.append(e.shared_gradient)
+        cq.append(e.shared_curvature)
+    var_u, texel_unresolved = np.concatenate(var_u), np.concatenate(texel_unresolved)
     variance = {}
     for n, sl in _columns(fit.partition.mapped).items():
-        u = fit.solution.p[:, sl]
+        u = p[:, sl]
         dxdu = np.asarray(jax.jvp(lambda a: to_constrained(n, a), (jnp.asarray(u),), (jnp.ones_like(u),))[1])
         variance[n] = var_u[:, sl] * dxdu ** 2
     if fit.partition.normals:
         sl = slice(fit.partition.p_size - 2, fit.partition.p_size)
-        slopes = fit.solution.p[:, sl]
+        slopes = p[:, sl]
         variance[NORMAL_MAP] = (var_u[:, sl].sum(1) / (1.0 + np.sum(slopes ** 2, axis=1)) ** 2)[:, None]
-    test = undetermined(fit.tiles, fit.solution.p, fit.solution.q, inverse, unresolved, variance, texel_unresolved,
-                        sigma2, cfg.significance)
-    return _Found(eq, sigma2, m, variance, test)
+    test = undetermined(parts, p, q, inverse, unresolved, variance, texel_unresolved, sigma2, cfg.significance)
+    return _Found(eq.schur, sigma2, m, variance, test, np.concatenate(wald_var), np.concatenate(gq),
+                  np.concatenate(cq))
 
 
-def _decide(fit: CandidateFit, texels: Texels, starts: TexelStarts, est, cfg: MapsConfig, normals: bool,
-            precision: str, masking: str, fixed, bar, say) -> Tuple[CandidateFit, Dict[str, Evidence], _Found]:
+def _decide(fit: CandidateFit, starts, est, cfg: MapsConfig, normals: bool, precision: str, masking: str, fixed,
+            bar, say) -> Tuple[CandidateFit, Dict[str, Evidence], _Found]:
     """The tests of :mod:`._select` on the fit: a default map that the data do not need is shared again, a
     shared parameter that the data demand becomes a map; solved again where either changed."""
-    found = _found(fit, texels, cfg, precision)
+    found = _found(fit, cfg, precision)
     decisions = _tests(fit, found, cfg)
     for n, e in decisions.items():
         say(f"  {n:28s} {e.test:5s} significant in {100 * e.share:6.2f} % of texels, gain {e.gain:.3g} of "
@@ -288,22 +339,27 @@ def _decide(fit: CandidateFit, texels: Texels, starts: TexelStarts, est, cfg: Ma
             f"{', '.join(add) or '-'}; solving again")
         mean = {n: _mean_value(fit, n, found.test.texels.get(n)) for n in drop}
         fit = _shared_again(fit, drop, mean, add, starts, cfg, normals and not flat, masking, fixed, bar)
-        found = _found(fit, texels, cfg, precision)
+        found = _found(fit, cfg, precision)
     return fit, decisions, found
 
 
 def _smoothed(fit: CandidateFit, smoothing: Smoothing, cfg: MapsConfig, sigma2: float):
     """The fit with its texels at the smoothness prior's minimum (:mod:`._smooth`), their costs the data's."""
-    s = smoothing.run(cfg.solver, fit.tiles, fit.solution.p, fit.solution.q, sigma2)
+    s = smoothing.run(cfg.solver, fit.parts.single(), fit.solution.p, fit.solution.q, sigma2)
     solution = fit.solution._replace(p=s.p, cost=s.data_cost, steps=fit.solution.steps + s.texel_steps)
     return replace(fit, solution=solution), s
 
 
 def _mean_value(fit: CandidateFit, name: str, undetermined_at: Optional[np.ndarray]):
-    """A map's mean over the texels that determine it (the specification's default where none does)."""
+    """A map's mean over the texels (of every process) that determine it (the specification's default where none
+    does)."""
     values, _ = fit.partition.mapped_values(fit.solution.p)
     keep = ~undetermined_at if undetermined_at is not None else np.ones(len(values[name]), dtype=bool)
-    return np.mean(values[name][keep], axis=0) if keep.any() else np.asarray(PARAMETERS[name].default, dtype=float)
+    every = fit.parts.collective
+    count = every.total(keep.sum())
+    if not count:
+        return np.asarray(PARAMETERS[name].default, dtype=float)
+    return every.sum(np.sum(values[name][keep], axis=0)) / count
 
 
 def _shared_again(fit, drop, mean, add, starts, cfg, normals, masking, fixed, bar):
@@ -328,42 +384,52 @@ def _columns(names) -> Dict[str, slice]:
 
 
 def _tests(fit: CandidateFit, found: _Found, cfg: MapsConfig) -> Dict[str, Evidence]:
-    """Every free parameter's test at the fit (see :mod:`._select`); a map's over the texels that determine it."""
-    sigma2, eq = found.sigma2, found.eq
-    gq, cq = eq.shared_gradient, eq.shared_curvature
+    """Every free parameter's test at the fit (see :mod:`._select`); a map's over the texels that determine it.
+    The statistics are each texel's; a map's Wald centre sums over every process, and the decision sees every
+    process's texels."""
+    sigma2, every = found.sigma2, fit.parts.collective
+    gq, cq, var = found.shared_gradient, found.shared_curvature, found.wald_variance
     total = fit.cost
-    var = np.diagonal(eq.block_inverse, axis1=1, axis2=2)
     out: Dict[str, Evidence] = {}
     p = fit.solution.p
+
+    def decide(test, stat, channels):
+        return cfg.test.decide(test, every.gather(stat), channels, sigma2, total)
+
     for n, sl in _columns(fit.partition.mapped).items():
         if n != "base_metalness":  # (the base's choice: decided by the search)
             und = found.test.texels[n]
-            e = cfg.test.decide("wald", wald(p[~und, sl], var[~und, sl], sigma2), sl.stop - sl.start, sigma2, total)
-            out[n] = replace(e, undetermined=float(und.mean()))
+            x, v = p[~und, sl], np.maximum(var[~und, sl], 1e-300)
+            weight = every.sum(np.sum(1.0 / v, axis=0))
+            centre = every.sum(np.sum(x / v, axis=0)) / np.where(weight > 0, weight, 1.0)
+            e = decide("wald", wald(x, v, sigma2, centre=centre), sl.stop - sl.start)
+            out[n] = replace(e, undetermined=every.total(und.sum()) / max(every.total(len(und)), 1))
     if fit.partition.normals:
         sl = slice(fit.partition.p_size - 2, fit.partition.p_size)
-        out[NORMAL_MAP] = cfg.test.decide("wald", wald(p[:, sl], var[:, sl], sigma2, centre=np.zeros(2)), 2,
-                                          sigma2, total)
+        out[NORMAL_MAP] = decide("wald", wald(p[:, sl], var[:, sl], sigma2, centre=np.zeros(2)), 2)
     for n, sl in _columns(fit.partition.shared.free).items():
-        out[n] = cfg.test.decide("score", score(gq[:, sl], cq[:, sl], sigma2), sl.stop - sl.start, sigma2, total)
+        out[n] = decide("score", score(gq[:, sl], cq[:, sl], sigma2), sl.stop - sl.start)
     return out
 
 
 def _maps_of(fit: CandidateFit, found: _Found):
-    """(maps, standard-error maps, every parameter's shared value (a mapped one: its mean over the texels)) of a
-    fit.  A texel where the data do not determine a map's value holds the mean of the texels that do (the
-    specification's default where none does) and a standard error of the parameter's range's width; texels
-    without samples take the mean of the others (the geometric normal for the normal map)."""
-    texels = fit.tiles.texels
+    """(maps, standard-error maps, every parameter's shared value (a mapped one: its mean over the texels),
+    coverage) of a fit, assembled from every process's texels.  A texel where the data do not determine a map's
+    value holds the mean of the texels that do (the specification's default where none does) and a standard
+    error of the parameter's range's width; texels without samples take the mean of the others (the geometric
+    normal for the normal map)."""
+    every = fit.parts.collective
+    bands = fit.parts.bands
+    index = every.gather(bands.index)
     mapped, normal = fit.partition.mapped_values(fit.solution.p)
     values = as_python(fit.partition.shared.unpack(jnp.asarray(fit.solution.q)))
-    h, w = texels.shape
+    h, w = bands.shape
     maps, std = {}, {}
 
     def image(x: np.ndarray, fill) -> np.ndarray:
-        full = np.empty((h * w,) + x.shape[1:])
+        full = np.empty((h * w,) + x.shape[1:], dtype=np.float32)
         full[...] = fill
-        full[texels.index] = x
+        full[index] = x
         return full.reshape((h, w) + x.shape[1:])
 
     for n in fit.partition.mapped:
@@ -372,15 +438,19 @@ def _maps_of(fit: CandidateFit, found: _Found):
         if und.any():
             x[und] = _mean_value(fit, n, und)
             sd[und] = parameter_width(n, values)
-        mean = np.mean(x, axis=0)
+        x, sd = every.gather(x.astype(np.float32)), every.gather(sd.astype(np.float32))
+        mean = np.mean(x.astype(float), axis=0)
         maps[n] = image(x, mean)
         std[n] = image(sd, 0.0)
         values[n] = tuple(float(c) for c in mean) if x.ndim > 1 else float(mean)
     if normal is not None:
-        maps[NORMAL_MAP] = image(normal, np.array([0.0, 0.0, 1.0]))
-        std[NORMAL_MAP] = image(np.degrees(np.sqrt(found.variance[NORMAL_MAP][:, 0])), 0.0)
+        maps[NORMAL_MAP] = image(every.gather(np.asarray(normal, dtype=np.float32)), np.array([0.0, 0.0, 1.0]))
+        angle = np.degrees(np.sqrt(found.variance[NORMAL_MAP][:, 0]))
+        std[NORMAL_MAP] = image(every.gather(angle.astype(np.float32)), 0.0)
     values = {k: check_value(k, v) for k, v in values.items()}
-    return maps, std, values
+    coverage = np.zeros(h * w, dtype=bool)
+    coverage[index] = True
+    return maps, std, values, coverage.reshape(h, w)
 
 
 def _undetermined_of(found: _Found) -> Dict[str, str]:

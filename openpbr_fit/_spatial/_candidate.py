@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import Any, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Optional, Sequence, Tuple, Union
 
 import jax.numpy as jnp
 import numpy as np
@@ -25,10 +25,11 @@ from .._fit._starts import Estimates, free_for, layer_values, started
 from .._fit._structure import Key
 from .._parameters import defaults
 from .._reparam import as_python
+from ._bands import TexelBands
 from ._devices import Devices
 from ._layout import Texels
 from ._params import TexelPartition
-from ._solver import SpatialSolution, SpatialSolver, Tiles
+from ._solver import Parts, SpatialSolution, SpatialSolver, Tiles
 
 __all__ = ["DEFAULT_MAPS", "SpatialKey", "TexelStarts", "CandidateFit", "shared_free", "solve_candidate", "solve_split",
            "heldout_costs"]
@@ -169,7 +170,7 @@ class CandidateFit:
     values: Dict[str, Any]
     """The shared values it started from (every parameter)."""
     solution: SpatialSolution
-    tiles: Tiles
+    parts: Parts
     heldout_cost: Optional[float] = None
     """½‖r‖² over the held-out images' samples (None: none held out)."""
     heldout_texels: Optional[np.ndarray] = None
@@ -179,14 +180,21 @@ class CandidateFit:
 
     @property
     def cost(self) -> float:
-        return float(self.solution.cost.sum())
+        """½‖r‖² over every texel (of every process)."""
+        return self.parts.collective.total(self.solution.cost.sum())
 
 
-def solve_candidate(key: SpatialKey, texels: Texels, starts: TexelStarts, est: Estimates, solver: SpatialSolver,
+Starts = Union[TexelStarts, Callable[[Texels], TexelStarts]]
+"""Where the texels start: their :class:`TexelStarts`, or how to compute them from a band's texels."""
+
+
+def solve_candidate(key: SpatialKey, texels: Union[Texels, TexelBands], starts: Starts, est: Estimates,
+                    solver: SpatialSolver,
                     normals: bool, dtype, masking: str, fixed: Mapping[str, Any] = {},
                     extra_maps: Sequence[str] = (), progress=None, shared_start: Optional[np.ndarray] = None,
                     parent: Optional[CandidateFit] = None) -> CandidateFit:
-    """The fit of structure ``key`` over ``texels`` from the texels' ``starts`` (see the module);
+    """The fit of structure ``key`` over ``texels`` (in memory, or bands of a capture) from the texels'
+    ``starts`` (see the module);
     ``shared_start``: the shared unknowns q to start from (another fit's of the same structure); ``parent``: the
     fit of a structure that ``key`` extends by a layer, whose shared values start the ones they share (the grid
     of shared starts then spans the new layer's parameters only)."""
@@ -196,38 +204,50 @@ def solve_candidate(key: SpatialKey, texels: Texels, starts: TexelStarts, est: E
     if parent is not None:
         fitted = as_python(parent.partition.shared.unpack(jnp.asarray(parent.solution.q)))
         values.update({n: fitted[n] for n in parent.partition.shared.free if n in free})
-    partition, structure, tiles, begin = _set_up(values, mapped, free, texels, solver, normals, dtype, masking)
-    texel_start = texel_starts(partition, key, starts, begin)
+    bands = texels if isinstance(texels, TexelBands) else TexelBands.of(texels)
+    partition, structure, parts, begin = _set_up(values, mapped, free, bands, solver, normals, dtype, masking)
+    starts_of = _starts_of(partition, key, bands, starts, begin)
     if shared_start is not None:
         q0 = np.asarray(shared_start, dtype=float)
     else:
         new_layers = tuple(k for k in key.layers if parent is None or k not in parent.key.layers)
-        q0 = _best_on_grid(new_layers, partition, begin, free, tiles, texel_start[0], solver)
+        q0 = _best_on_grid(new_layers, partition, begin, free, parts.single(), starts_of(0)[0], solver)
     box = tuple(np.asarray(b, dtype=float) for b in partition.shared.box())
-    sol = solver.solve(tiles, texel_start, q0, box, progress)
-    return CandidateFit(key, partition, structure, values, sol, tiles)
+    sol = solver.solve(parts, starts_of, q0, box, progress)
+    return CandidateFit(key, partition, structure, values, sol, parts)
 
 
 def solve_split(fit: CandidateFit, values: Mapping[str, Any], mapped: Sequence[str], free: Sequence[str],
-                starts: TexelStarts, solver: SpatialSolver, normals: bool, masking: str,
+                starts: Starts, solver: SpatialSolver, normals: bool, masking: str,
                 progress=None) -> CandidateFit:
     """``fit``'s structure over its texels with another split (the ``mapped`` parameters, the shared ``free``
     ones, ``normals`` fitted or not), from the shared ``values`` (every parameter)."""
-    partition, structure, tiles, begin = _set_up(values, mapped, free, fit.tiles.texels, solver, normals,
-                                                 fit.tiles.dtype, masking)
+    bands = fit.parts.bands
+    partition, structure, parts, begin = _set_up(values, mapped, free, bands, solver, normals, fit.parts.dtype,
+                                                 masking)
     q0 = np.asarray(partition.shared.pack(begin), dtype=float)
     box = tuple(np.asarray(b, dtype=float) for b in partition.shared.box())
-    sol = solver.solve(tiles, texel_starts(partition, fit.key, starts, begin), q0, box, progress)
-    return CandidateFit(fit.key, partition, structure, dict(values), sol, tiles)
+    sol = solver.solve(parts, _starts_of(partition, fit.key, bands, starts, begin), q0, box, progress)
+    return CandidateFit(fit.key, partition, structure, dict(values), sol, parts)
 
 
-def _set_up(values, mapped, free, texels: Texels, solver: SpatialSolver, normals: bool, dtype, masking: str):
-    """(partition, structure, tiles, the start values with ``free`` switched on) of a split."""
+def _set_up(values, mapped, free, bands: TexelBands, solver: SpatialSolver, normals: bool, dtype, masking: str):
+    """(partition, structure, parts, the start values with ``free`` switched on) of a split."""
     begin = started(values, free)
     partition = TexelPartition.create(begin, mapped, free, normals)
     structure = structure_of(begin).with_masking(masking)
-    tiles = Tiles(texels, partition, structure, solver.tile, dtype, Devices.of(solver.devices))
-    return partition, structure, tiles, begin
+    parts = Parts(bands, partition, structure, solver.tile, dtype, Devices.of(solver.devices))
+    return partition, structure, parts, begin
+
+
+def _starts_of(partition: TexelPartition, key: SpatialKey, bands: TexelBands, starts: Starts, begin):
+    """Band i's start vectors (:func:`texel_starts`), from given starts (one band) or computed from its texels."""
+    if isinstance(starts, TexelStarts):
+        if len(bands) != 1:
+            raise ValueError("the texels' starts are given for one band; expected how to compute them per band")
+        given = texel_starts(partition, key, starts, begin)
+        return lambda i: given
+    return lambda i: texel_starts(partition, key, starts(bands.texels(i)), begin)
 
 
 def _best_on_grid(layers: Sequence[str], partition: TexelPartition, values: Mapping[str, Any], free: Sequence[str],
@@ -251,5 +271,5 @@ def _best_on_grid(layers: Sequence[str], partition: TexelPartition, values: Mapp
 
 def heldout_costs(fit: CandidateFit, heldout: Texels, solver: SpatialSolver) -> np.ndarray:
     """Each texel's ½‖r_t‖² over its held-out slots at the fit's unknowns (the same texels, their other images)."""
-    tiles = Tiles(heldout, fit.partition, fit.structure, solver.tile, fit.tiles.dtype, fit.tiles.devices)
+    tiles = Tiles(heldout, fit.partition, fit.structure, solver.tile, fit.parts.dtype, fit.parts.devices)
     return solver.costs(tiles, fit.solution.p, fit.solution.q)

@@ -111,16 +111,18 @@ def shared_inverse(schur: np.ndarray, rcond: float, loading: float) -> Tuple[np.
     return covariance(schur, rcond, loading)
 
 
-def undetermined(tiles, p: np.ndarray, q: np.ndarray, inverse: np.ndarray, unresolved: np.ndarray,
+def undetermined(parts, p: np.ndarray, q: np.ndarray, inverse: np.ndarray, unresolved: np.ndarray,
                  texel_variance: Dict[str, np.ndarray], texel_unresolved: np.ndarray, sigma2: float,
                  significance: float) -> Undetermined:
     """The test (see the module) at (p, q): ``texel_variance`` holds each mapped parameter's variance per
     texel and channel, in its own units, at σ² = ``sigma2``, and ``texel_unresolved`` (T, P) the entries of p
     that load on a direction of their texel's block that the data do not resolve (:func:`texel_inverses`);
-    ``inverse`` and ``unresolved``: :func:`shared_inverse` of S at (p, q)."""
-    partition: TexelPartition = tiles.partition
+    ``inverse`` and ``unresolved``: :func:`shared_inverse` of S at (p, q); ``parts``: the texels'
+    (:class:`._solver.Parts`)."""
+    partition: TexelPartition = parts.partition
     names, probes, masks = probes_of(partition, q)
-    flat = range_scan(tiles, p, q, probes, masks) < significance
+    flat = np.concatenate([range_scan(parts.tiles(i), p[parts.rows(i)], q, probes, masks)
+                           for i in range(len(parts))]) < significance
     level = max(sigma2, significance ** 2) / sigma2
     values = jax.tree_util.tree_map(np.asarray, partition.shared.unpack(jnp.asarray(q)))
     texels, i = {}, 0
@@ -145,7 +147,7 @@ def undetermined(tiles, p: np.ndarray, q: np.ndarray, inverse: np.ndarray, unres
             wide = np.any(sd[sl] * math.sqrt(level) > 0.5 * parameter_width(n, values))
             if unresolved[sl].any():
                 shared[n] = "it trades off against other shared values in a combination that the data do not resolve"
-            elif bool(np.all(flat[:, len(partition.mapped) + j])) or wide:
+            elif bool(parts.collective.all(np.all(flat[:, len(partition.mapped) + j]))) or wide:
                 shared[n] = ("the data barely constrain it (its standard error at a residual of 0.1 % spans half "
                              "its range, or its whole range changes no sample by 0.1 %)")
     return Undetermined(texels, shared, shared_std)

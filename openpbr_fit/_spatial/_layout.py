@@ -9,7 +9,7 @@ solver's kernels map over the texel axis.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 
@@ -59,9 +59,12 @@ class Texels:
         return Texels(self.index, self.shape, arrays, self.present & np.asarray(keep)[None, :], self.sample)
 
 
-def texels_of(samples: Samples, weight_floor: float) -> Texels:
+def texels_of(samples: Samples, weight_floor: float, floor: Optional[np.ndarray] = None,
+              slots: Optional[int] = None) -> Texels:
     """The :class:`Texels` of a capture's samples, with the fit's relative-residual weights
-    1 / (|observed| + weight_floor * the channel's mean + 1e-6) (the channel means over every sample)."""
+    1 / (|observed| + weight_floor * the channel's mean + 1e-6) (the channel means over every sample; ``floor``
+    (3,): that floor where the samples are a band of the capture's, :mod:`._bands`).  ``slots``: one per image of
+    the capture, a sample's slot its image (default: one per image that has a sample)."""
     meta = samples.meta
     if meta.width <= 0 or meta.height <= 0:
         raise ValueError(f"{meta.path or 'the samples'}: maps need a capture's images (texels are its pixels); "
@@ -69,14 +72,15 @@ def texels_of(samples: Samples, weight_floor: float) -> Texels:
     pixel = np.asarray(samples.pixel, dtype=np.int64)
     image = np.asarray(samples.image, dtype=np.int64)
     index, texel = np.unique(pixel, return_inverse=True)
-    slot_of = np.unique(image, return_inverse=True)[1]
-    t, k = len(index), int(slot_of.max()) + 1 if len(slot_of) else 0
+    slot_of = np.unique(image, return_inverse=True)[1] if slots is None else image
+    t = len(index)
+    k = slots if slots is not None else (int(slot_of.max()) + 1 if len(slot_of) else 0)
     sample = np.full((t, k), -1, dtype=np.int64)
     sample[texel, slot_of] = np.arange(len(pixel))
     present = sample >= 0
     take = np.where(present, sample, 0)
     obs = np.asarray(samples.observed, dtype=float)
-    weight = 1.0 / (np.abs(obs) + floors(obs, weight_floor))
+    weight = 1.0 / (np.abs(obs) + (floors(obs, weight_floor) if floor is None else np.asarray(floor)[None, :]))
     columns = dict(wo=samples.wo, wi=samples.wi, illuminance=samples.illuminance, exposure=samples.exposure,
                    observed=obs, weight=weight)
     arrays = {}

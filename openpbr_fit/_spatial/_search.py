@@ -50,7 +50,7 @@ class SpatialSearch:
     def beats(self, c: CandidateFit, other: CandidateFit, floor: float) -> Tuple[bool, float]:
         """Whether ``c`` beats ``other`` (see the module), and the share of texels that gain significantly less
         the share that lose."""
-        m = int(np.sum(other.tiles.texels.arrays["weight"] > 0))
+        m = other.parts.residuals()
         sigma2 = noise_variance(other.solution.cost, m / max(len(other.solution.cost), 1) - other.partition.p_size,
                                 floor)
         gain = other.heldout_texels - c.heldout_texels

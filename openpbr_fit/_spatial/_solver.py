@@ -10,14 +10,18 @@ Outer solve (the shared q): a damped Gauss-Newton step on the Schur complement o
 sensitivity, p_t + (dp_t/dq) Δq, and then re-solved by the inner solve at the new q (variable projection: the
 shared step sees every texel at its own optimum).  A step is kept where the total cost falls; otherwise μ grows.
 
-Memory is one tile's Jacobian at a time, plus the (T, P) unknowns and the (T, P, Q) sensitivities on the host.
+The texels come in parts (:class:`Parts`, one per band of :mod:`._bands`): the inner solves run part by part, the
+shared step's sums add the parts' and then the processes' (:class:`._distributed.Collective`).  Memory is one
+tile's Jacobian at a time on the devices, one part's texel arrays (or all of them, where they are kept), and the
+(T, P) unknowns on the host; the (T, P, Q) sensitivities are kept only with the parts, and otherwise computed again
+part by part where the shared step moves the texels.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Callable, List, NamedTuple, Optional
+from typing import Callable, List, NamedTuple, Optional, Tuple
 
 import numpy as np
 
@@ -28,7 +32,7 @@ from ._layout import Texels
 from ._params import TexelPartition
 from ._problem import TexelProblem
 
-__all__ = ["SpatialSolver", "SpatialSolution", "Tiles"]
+__all__ = ["SpatialSolver", "SpatialSolution", "Tiles", "Parts"]
 
 
 class Tiles:
@@ -85,23 +89,60 @@ class Tiles:
 
 
 class Normal(NamedTuple):
-    """The bordered normal equations of every texel, on the host (see :func:`._problem.bordered_terms`)."""
+    """The bordered normal equations, on the host (see :func:`._problem.bordered_terms`): the sums over the texels
+    (and the processes), and those per-texel terms that were asked for (the others None)."""
 
-    cost: np.ndarray
-    sensitivity: np.ndarray
-    block_inverse: np.ndarray
-    shared_gradient: np.ndarray
-    shared_curvature: np.ndarray
-    block: np.ndarray
-    border: np.ndarray
-    texel_gradient: np.ndarray
     schur: np.ndarray
     gradient: np.ndarray
     shared_block: np.ndarray
+    cost: Optional[np.ndarray] = None
+    sensitivity: Optional[np.ndarray] = None
+    block_inverse: Optional[np.ndarray] = None
+    shared_gradient: Optional[np.ndarray] = None
+    shared_curvature: Optional[np.ndarray] = None
+    block: Optional[np.ndarray] = None
+    border: Optional[np.ndarray] = None
+    texel_gradient: Optional[np.ndarray] = None
 
     PER_TEXEL = ("cost", "sensitivity", "block_inverse", "shared_gradient", "shared_curvature", "block", "border",
                  "texel_gradient")
     SUMMED = ("schur", "gradient", "shared_block")
+
+
+class Parts:
+    """A fit's texels (:class:`._bands.TexelBands`) under one split: each band's :class:`Tiles`, made when a pass
+    reaches it.  ``rows(i)``: band i's texels' rows in the fit's (T, ...) arrays."""
+
+    def __init__(self, bands, partition: TexelPartition, structure: Structure, size: int, dtype,
+                 devices: Optional[Devices] = None):
+        self.bands, self.partition, self.structure, self.size, self.dtype = bands, partition, structure, size, dtype
+        self.devices = devices if devices is not None else Devices.of(1)
+        self.collective = bands.collective
+
+    def __len__(self) -> int:
+        return len(self.bands)
+
+    @property
+    def count(self) -> int:
+        return self.bands.count
+
+    def rows(self, i: int) -> slice:
+        return self.bands.rows(i)
+
+    def tiles(self, i: int) -> Tiles:
+        return Tiles(self.bands.texels(i), self.partition, self.structure, self.size, self.dtype, self.devices)
+
+    def residuals(self) -> int:
+        """The residuals over every process's texels."""
+        return int(self.collective.total(self.bands.residuals))
+
+    def single(self) -> Tiles:
+        """The one part's tiles (a fit that needs every texel at once: the smoothness prior)."""
+        if len(self) != 1 or self.collective.count != 1:
+            raise ValueError("this step needs every texel in one process's memory; the capture is fitted in "
+                             f"{len(self)} bands over {self.collective.count} processes (raise --memory-budget, "
+                             "or fit without --distributed)")
+        return self.tiles(0)
 
 
 class SpatialSolution(NamedTuple):
@@ -210,54 +251,84 @@ class SpatialSolver:
         pick = best * t + np.arange(t)
         return p[pick], cost[best, np.arange(t)], conv[pick], steps, best
 
-    def bordered(self, tiles: Tiles, p: np.ndarray, q: np.ndarray) -> "Normal":
-        """The bordered normal equations at (p, q) over every tile, on the host (a padding row has weight 0: its
-        residual and Jacobian are 0, so it adds nothing to the sums)."""
+    def bordered(self, tiles: Tiles, p: np.ndarray, q: np.ndarray, fields=Normal.PER_TEXEL) -> Normal:
+        """The bordered normal equations at (p, q) over every tile of ``tiles``, on the host, with the per-texel
+        terms ``fields`` (a padding row has weight 0: its residual and Jacobian are 0, so it adds nothing to the
+        sums)."""
         n = len(p)
         qd = device_array(q, tiles.dtype)
         outs = [(rows, tiles.devices.bordered_terms(tiles.problem(rows), tiles.padded(p[rows]), qd))
                 for rows in tiles.cut(np.arange(n))]
-        per = {name: [] for name in Normal.PER_TEXEL}
+        per = {name: [] for name in fields}
         summed = {name: 0.0 for name in Normal.SUMMED}
         for rows, o in outs:
             k = len(rows)
-            for name in Normal.PER_TEXEL:
+            for name in fields:
                 per[name].append(np.asarray(getattr(o, name), dtype=float)[:k])
             for name in Normal.SUMMED:
                 summed[name] = summed[name] + np.asarray(getattr(o, name), dtype=float)
         return Normal(**{k: np.concatenate(v) for k, v in per.items()}, **summed)
 
-    def solve(self, tiles: Tiles, starts: List[np.ndarray], q: np.ndarray, q_box,
+    def sums(self, parts: Parts, p: np.ndarray, q: np.ndarray, fields=()) -> Tuple[Normal, List[Normal]]:
+        """(the bordered sums over every part and process, each part's own terms with its per-texel ``fields``)."""
+        each = [self.bordered(parts.tiles(i), p[parts.rows(i)], q, fields) for i in range(len(parts))]
+        summed = {f: parts.collective.sum(sum(getattr(e, f) for e in each)) for f in Normal.SUMMED}
+        return Normal(**summed), each
+
+    def multistart_parts(self, parts: Parts, starts_of: Callable[[int], List[np.ndarray]], q: np.ndarray,
+                         progress: Optional[Callable] = None):
+        """:meth:`multistart` part by part: (p, cost, converged, texel steps run)."""
+        p, cost, conv, steps = [], [], [], 0
+        k, done = None, 0
+        for i in range(len(parts)):
+            starts = starts_of(i)
+            k = len(starts)
+            step = None if progress is None else (lambda d, t, base=done: progress(base + d, parts.count * k))
+            out = self.multistart(parts.tiles(i), starts, q, step)
+            done += len(starts[0]) * k
+            p.append(out[0]), cost.append(out[1]), conv.append(out[2])
+            steps += out[3]
+        return np.concatenate(p), np.concatenate(cost), np.concatenate(conv), steps
+
+    def solve(self, parts: Parts, starts_of: Callable[[int], List[np.ndarray]], q: np.ndarray, q_box,
               progress: Optional[Callable] = None) -> SpatialSolution:
-        """The whole problem from the texels' ``starts`` (each (T, P): the inner solve keeps each texel's best)
-        and q: shared steps while they lower the total cost (:meth:`shared_steps`); then, up to ``restarts``
-        times, the texels far costlier than the median solved again from their starts and their own p at the new
-        q, and shared steps again where that lowered the cost by more than ``outer_rtol`` (texels fitted at a
-        poor first q keep minima that no shared step leaves: a coated sample's cost fell from 51 to 0.37)."""
+        """The whole problem from the texels' starts (``starts_of(i)``: part i's, each (T_i, P); the inner solve
+        keeps each texel's best) and q: shared steps while they lower the total cost (:meth:`shared_steps`); then,
+        up to ``restarts`` times, the texels far costlier than the median solved again from their starts and their
+        own p at the new q, and shared steps again where that lowered the cost by more than ``outer_rtol``
+        (texels fitted at a poor first q keep minima that no shared step leaves: a coated sample's cost fell from
+        51 to 0.37)."""
         t0 = time.perf_counter()
-        p, cost, conv, steps, _ = self.multistart(tiles, starts, q, progress)
+        every = parts.collective
+        p, cost, conv, steps = self.multistart_parts(parts, starts_of, q, progress)
         outer = 0
         for round_ in range(self.restarts + 1):
             if not len(q):
                 break
             if round_:
-                before = float(cost.sum())
-                worse = np.flatnonzero(cost > self.restart_ratio * np.median(cost))
-                if not len(worse):
+                before = every.total(cost.sum())
+                worse = cost > self.restart_ratio * np.median(every.gather(cost))
+                if not every.total(worse.sum()):
                     break
-                sub = tiles.of(worse)
-                p_w, cost_w, conv_w, more, _ = self.multistart(sub, [x[worse] for x in starts] + [p[worse]], q)
-                steps += more
                 p, cost, conv = p.copy(), cost.copy(), conv.copy()
-                p[worse], cost[worse], conv[worse] = p_w, cost_w, conv_w
-                if before - float(cost.sum()) <= self.outer_rtol * before:
+                for i in range(len(parts)):
+                    rows = np.arange(parts.count)[parts.rows(i)]
+                    w = rows[worse[rows]]
+                    if not len(w):
+                        continue
+                    sub = parts.tiles(i).of(w - rows[0])
+                    p_w, cost_w, conv_w, more, _ = self.multistart(sub, [x[w - rows[0]] for x in starts_of(i)]
+                                                                   + [p[w]], q)
+                    steps += more
+                    p[w], cost[w], conv[w] = p_w, cost_w, conv_w
+                if before - every.total(cost.sum()) <= self.outer_rtol * before:
                     break
-            p, q, cost, conv, more, taken = self.shared_steps(tiles, p, q, cost, conv, q_box)
+            p, q, cost, conv, more, taken = self.shared_steps(parts, p, q, cost, conv, q_box)
             steps += more
             outer += taken
         return SpatialSolution(p, q, cost, conv, steps, outer, time.perf_counter() - t0)
 
-    def shared_steps(self, tiles: Tiles, p, q, cost, conv, q_box):
+    def shared_steps(self, parts: Parts, p, q, cost, conv, q_box):
         """Shared steps from (p, q) while they lower the total cost: (p, q, cost, converged, texel steps, shared
         steps taken).  Each is a damped Gauss-Newton step on the Schur complement, (S + μ diag S) Δq = -b, every
         texel moved along its sensitivity and then solved again at the new q (variable projection, Golub and
@@ -266,26 +337,32 @@ class SpatialSolver:
         stayed 200 times the variable projection's after 60 steps)."""
         outer, mu, steps = 0, 1e-3, 0
         lo, hi = q_box
-        p_lo, p_hi = tiles.partition.p_box()
-        m = int(np.sum(tiles.texels.arrays["weight"] > 0))  # the residuals
+        p_lo, p_hi = parts.partition.p_box()
+        every = parts.collective
+        m = parts.residuals()
+        keep = ("sensitivity",) if parts.bands.keep else ()  # (else computed again where the texels move)
         while outer < self.outer_steps:
-            eq = self.bordered(tiles, p, q)
+            eq, each = self.sums(parts, p, q, keep)
             s, b = eq.schur, eq.gradient
             d = np.diag(s)
             a = s + np.diag(mu * d + 1e-12 * max(d.mean(), 1e-30))
             if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
                 break
             dq = -np.linalg.lstsq(a, b, rcond=None)[0]
-            total = float(cost.sum())
+            total = every.total(cost.sum())
             promised = -(b @ dq + 0.5 * dq @ s @ dq)
             if promised <= self.outer_rtol * total or total <= self.floor_cost * m:
                 break  # (the Gauss-Newton model promises no gain, or the residuals are below the floor)
             q_new = np.clip(q + dq, lo, hi)
-            p_new = np.clip(p + np.einsum("tpq,q->tp", eq.sensitivity, q_new - q), p_lo, p_hi)
-            p_new, cost_new, conv_new, more = self.inner(tiles, p_new, q_new)
-            steps += more
+            p_new, cost_new, conv_new = p.copy(), cost.copy(), conv.copy()
+            for i in range(len(parts)):
+                rows, tiles = parts.rows(i), parts.tiles(i)
+                sens = each[i].sensitivity if keep else self.bordered(tiles, p[rows], q, ("sensitivity",)).sensitivity
+                start = np.clip(p[rows] + np.einsum("tpq,q->tp", sens, q_new - q), p_lo, p_hi)
+                p_new[rows], cost_new[rows], conv_new[rows], more = self.inner(tiles, start, q_new)
+                steps += more
             outer += 1
-            total_new = float(cost_new.sum())
+            total_new = every.total(cost_new.sum())
             if self.trace is not None:
                 self.trace(outer, total, total_new, mu)
             if np.isfinite(total_new) and total_new < total:
