@@ -34,6 +34,7 @@ SECTIONS: Dict[str, str] = {
     "svbrdf-scaling": "maps.md",
     "svbrdf-alternatives": "maps.md",
     "svbrdf-smoothing": "maps.md",
+    "svbrdf-scale-out": "maps.md",
 }
 
 

@@ -91,7 +91,7 @@ def render(name: str, size: int, lights: int, folder: Path) -> Path:
 def one(args) -> dict:
     """One configuration, in this process (see the module)."""
     import openpbr_fit as opf
-    from openpbr_fit._maps import NORMAL_MAP, MaterialMaps
+    from openpbr_fit._maps import MaterialMaps
 
     name, structure, size, lights, twice = args
     with tempfile.TemporaryDirectory() as tmp:
@@ -104,14 +104,23 @@ def one(args) -> dict:
             result = opf.fit_maps(folder, structure=structure)
             walls.append(time.perf_counter() - t0)
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    mm, cov = result.material, result.material.coverage
     chosen = structure if structure != "auto" else f"auto: {result.structure}"
     row = {"capture": name, "structure": chosen, "texels": size * size, "lights": lights,
            "cold_s": walls[0], "warm_s": walls[-1] if twice else float("nan"),
            "compile_s": max(walls[0] - walls[1], 0.0) if twice else float("nan"),
            "texel_steps": result.metrics["texel_steps"], "shared_steps": result.metrics["shared_steps"],
            "relative_rmse": result.metrics["relative_rmse"], "peak_rss_mb": rss / 1024.0,
-           "rss_before_fit_mb": rss0 / 1024.0, "maps": ",".join(mm.maps)}
+           "rss_before_fit_mb": rss0 / 1024.0, "maps": ",".join(result.material.maps)}
+    row.update(accuracy(result.material, truth))
+    return row
+
+
+def accuracy(mm, truth) -> dict:
+    """The shares of texels within 0.01 of the truth in base colour and roughness (of those whose standard error
+    is below 0.005, and the share of those) and within 1 degree in the normal."""
+    from openpbr_fit._maps import NORMAL_MAP
+
+    cov, row = mm.coverage, {}
     for key in ("base_color", "specular_roughness"):
         if key in mm.maps:
             err = np.abs(mm.maps[key][cov] - truth.maps[key][cov]).reshape(int(cov.sum()), -1).max(1)
@@ -168,13 +177,173 @@ def _groups(rows):
     return out
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# Scale out (--scale-out): devices, processes, tile sizes and a capture larger than the memory budget
+# ---------------------------------------------------------------------------------------------------------------
+
+SCALE_SECTION = "svbrdf-scale-out"
+
+
+def _child(code: str, env: dict, timeout: float = 7200) -> dict:
+    """Run ``code`` (which prints one JSON line last) in a fresh Python; its record, with its peak RSS."""
+    wrapped = ("import json, resource, sys, time\n" f"sys.path.insert(0, {str(ROOT)!r})\n" + code +
+               "\nrecord['peak_rss_mb'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0\n"
+               "print(json.dumps(record))\n")
+    proc = subprocess.run([sys.executable, "-c", wrapped], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "OPENPBR_FIT_NO_CACHE": "1", "JAX_PLATFORMS": "cpu", **env})
+    if proc.returncode:
+        raise RuntimeError(proc.stderr[-3000:])
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+FIT_TWICE = """
+import openpbr_fit as opf
+from dataclasses import replace
+from openpbr_fit._spatial import MapsConfig, SpatialSolver
+cfg = MapsConfig(solver=SpatialSolver(devices={devices}, tile={tile}),
+                 search_solver=replace(MapsConfig().search_solver, devices={devices}, tile={tile}))
+walls = []
+for _ in range({fits}):
+    t0 = time.perf_counter()
+    r = opf.fit_maps({folder!r}, structure="dielectric", config=cfg, memory={memory})
+    walls.append(time.perf_counter() - t0)
+from pathlib import Path
+from openpbr_fit._maps import MaterialMaps
+sys.path.insert(0, {experiments!r})
+from svbrdf_scaling import accuracy
+record = dict(walls=walls, texels=r.texels, rmse=r.metrics["relative_rmse"],
+              **accuracy(r.material, MaterialMaps.load(Path({folder!r}).parent / "truth")))
+"""
+
+FIT_SHARED = """
+from openpbr_fit._spatial._distributed import initialise
+every = initialise()
+import openpbr_fit as opf
+walls = []
+for _ in range(2):
+    t0 = time.perf_counter()
+    r = opf.fit_maps({folder!r}, structure="dielectric", collective=every)
+    walls.append(time.perf_counter() - t0)
+from pathlib import Path
+from openpbr_fit._maps import MaterialMaps
+sys.path.insert(0, {experiments!r})
+from svbrdf_scaling import accuracy
+record = dict(walls=walls, texels=r.texels, rmse=r.metrics["relative_rmse"], process=every.index,
+              **accuracy(r.material, MaterialMaps.load(Path({folder!r}).parent / "truth")))
+"""
+
+
+def _fit(folder: Path, devices: int = 1, tile: int = 1024, fits: int = 1, memory=None) -> str:
+    return FIT_TWICE.format(devices=devices, tile=tile, fits=fits, folder=str(folder), memory=memory,
+                            experiments=str(ROOT / "experiments"))
+
+
+def _processes(folder: Path, count: int) -> dict:
+    """The two-fit record of ``count`` processes sharing the fit on this machine (process 0's, its RSS the
+    largest of theirs)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    env = {"JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}", "JAX_NUM_PROCESSES": str(count)}
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(count) as pool:
+        records = list(pool.map(lambda i: _child(FIT_SHARED.format(folder=str(folder), experiments=str(ROOT / "experiments")),
+                                                 {**env, "JAX_PROCESS_ID": str(i)}), range(count)))
+    out = dict(records[0])
+    out["peak_rss_mb"] = max(r["peak_rss_mb"] for r in records)
+    out["walls"] = [max(r["walls"][k] for r in records) for k in range(2)]
+    return out
+
+
+def scale_out(out: Path, side: int, large: int, budget: str, docs: bool) -> str:
+    from openpbr_fit._spatial._bands import parse_bytes
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("small", "large"):
+            (Path(tmp) / name).mkdir()
+        small = render("sv_relief", side, 16, Path(tmp) / "small")
+        for devices in (1, 2):
+            r = _child(_fit(small, devices=devices, fits=2),
+                       {"XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"})
+            rows.append(dict(kind="devices", setting=f"{devices} CPU device{'s' if devices > 1 else ''}", **r))
+            print(rows[-1], file=sys.stderr, flush=True)
+        r = _processes(small, 2)
+        rows.append(dict(kind="processes", setting="2 processes (1 device each)", **r))
+        print(rows[-1], file=sys.stderr, flush=True)
+        for tile in (256, 1024, 4096):
+            r = _child(_fit(small, tile=tile), {})
+            rows.append(dict(kind="tile", setting=f"tiles of {tile}", **r))
+            print(rows[-1], file=sys.stderr, flush=True)
+        if large:
+            t0 = time.perf_counter()
+            _child(f"from pathlib import Path\nsys.path.insert(0, {str(ROOT / 'experiments')!r})\n"
+                   f"from svbrdf_scaling import render\nrender('sv_relief', {large}, 16, Path({tmp!r}) / 'large')\n"
+                   "record = {}", {})
+            render_s = time.perf_counter() - t0
+            folder = Path(tmp) / "large" / "capture"
+            r = _child(_fit(folder, memory=parse_bytes(budget)), {})
+            rows.append(dict(kind="budget", setting=f"{large}² within a {budget} budget", render_s=render_s, **r))
+            print(rows[-1], file=sys.stderr, flush=True)
+    text = scale_table(rows)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "svbrdf_scale_out.md").write_text(text + "\n")
+    (out / "svbrdf_scale_out.json").write_text(json.dumps(rows, indent=1) + "\n")
+    if docs:
+        from _docs import replace_section
+
+        replace_section(SCALE_SECTION, text)
+    return text
+
+
+def scale_table(rows) -> str:
+    head = ("| run | texels | cold wall | warm wall | texels/s (warm) | peak RSS | relative RMSE | colour ok | "
+            "roughness ok | normal ok |")
+    out = [head, "|" + "---|" * 10]
+
+    def pct(r, k):
+        v = r.get(k)
+        return "—" if v is None or v != v else f"{100 * v:.1f} %"
+
+    for r in rows:
+        walls = r["walls"]
+        warm = walls[1] if len(walls) > 1 else float("nan")
+        rate = r["texels"] / (warm if warm == warm else walls[0])
+        out.append(f"| {r['setting']} | {r['texels']:,} | {walls[0]:.1f} s | "
+                   f"{'—' if warm != warm else f'{warm:.1f} s'} | {rate:,.0f}{'' if warm == warm else ' (cold)'} | "
+                   f"{r['peak_rss_mb']:.0f} MB | {r['rmse']:.2g} | {pct(r, 'base_color_ok')} | "
+                   f"{pct(r, 'specular_roughness_ok')} | {pct(r, 'normal_ok')} |")
+    big = [r for r in rows if r["kind"] == "budget"]
+    note = (f"  The {big[0]['setting']} capture took {big[0]['render_s']:.0f} s to render (not in the table)."
+            if big else "")
+    side = int(round(rows[0]["texels"] ** 0.5))
+    return ("\n".join(out) + f"\n\nThe relief (`sv_relief`, dielectric given, normals fitted) at {side}² under 16 lights "
+            "but the last row; each run in a fresh process on this machine (2 CPU cores, float32, no compilation cache): "
+            "cold includes the compiles, warm is a second fit in the same process.  Forced CPU devices "
+            "(`XLA_FLAGS=--xla_force_host_platform_device_count=N`) and processes (`jax.distributed` over gloo on "
+            "localhost) share the same two cores, so they show what the sharding costs, not what more hardware "
+            "gains; peak RSS is the process's (of two processes, the larger); ok as in the table above." + note +
+            "  Written by `experiments/svbrdf_scaling.py --scale-out`.")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default=str(ROOT / "experiments" / "results"))
     ap.add_argument("--no-docs", action="store_true")
     ap.add_argument("--one", help=argparse.SUPPRESS)
+    ap.add_argument("--scale-out", action="store_true",
+                    help="devices, processes, tile sizes and a capture larger than the memory budget instead")
+    ap.add_argument("--large", type=int, default=2048, help="--scale-out: the large capture's side (0: none)")
+    ap.add_argument("--budget", default="4G", help="--scale-out: the large capture's memory budget")
     args = ap.parse_args(argv)
+    if args.scale_out:
+        print(scale_out(Path(args.out), 32 if args.quick else 128, 0 if args.quick else args.large, args.budget,
+                        not (args.quick or args.no_docs)))
+        return 0
     if args.one:
         print(json.dumps(one(json.loads(args.one))))
         return 0

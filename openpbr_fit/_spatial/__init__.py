@@ -51,6 +51,11 @@ __all__ = ["fit_maps", "MapsResult", "MapsConfig", "SpatialKey", "SpatialSearch"
            "Evidence", "Smoothing", "MemoryBudget", "Collective", "SEARCH_LAYERS", "DEFAULT_MAPS"]
 
 
+MAX_UNKNOWNS = 16
+"""The unknowns of a texel's Jacobian that a tile's size allows for (a mixed base with a coat and fitted normals has
+about 12)."""
+
+
 @dataclass(frozen=True)
 class MapsConfig:
     """The settings of a spatially varying fit."""
@@ -150,6 +155,10 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
     smoothing = smooth if isinstance(smooth, Smoothing) or smooth is None else Smoothing(smooth)
     budget = memory if isinstance(memory, MemoryBudget) else MemoryBudget(memory)
     bands, path = _bands_of(data, weight_floor, budget, every, say)
+    tile = budget.tile(bands.slots, bands.lights, MAX_UNKNOWNS, cfg.solver.tile)
+    if tile < cfg.solver.tile:  # (the search's tiles as the fit's: the fit reuses the executables it compiled)
+        cfg = replace(cfg, solver=replace(cfg.solver, tile=tile), search_solver=replace(cfg.search_solver, tile=tile))
+        say(f"tiles of {tile} texels (the memory budget's)")
     if smoothing is not None and (len(bands) > 1 or every.count > 1):
         raise ValueError(f"--smooth: the smoothness prior needs every texel in one process's memory; this capture "
                          f"is fitted in {len(bands)} bands over {every.count} processes (raise --memory-budget, "

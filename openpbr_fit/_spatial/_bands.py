@@ -65,6 +65,8 @@ class MemoryBudget:
     tile's work on the device, the texels' unknowns and the outputs)."""
     reading: float = 0.15
     """The share that one band's reading (its samples and their texel arrays) may take."""
+    device: float = 0.1
+    """The share that one tile's work on the device may take (:meth:`tile`)."""
     band_rows: Optional[int] = None
     """Rows per band, where given (otherwise from the budget)."""
     keep: Optional[bool] = None
@@ -86,6 +88,20 @@ class MemoryBudget:
         return max(1, min(rows, band)), keep
 
 
+    def tile(self, slots: int, lights: int, unknowns: int, wanted: int) -> int:
+        """The texels per tile (at most ``wanted``) whose work on the device takes at most ``device`` of the
+        budget (:data:`TILE_BYTES` per texel, slot, light and unknown)."""
+        per_texel = TILE_BYTES * slots * max(lights, 1) * (unknowns + 1)
+        return int(max(16, min(wanted, self.device * self.bytes() // per_texel)))
+
+
+TILE_BYTES = 160
+"""A tile's device memory per texel, per slot, light and unknown (plus one), in bytes: XLA's memory analysis of the
+texel steps and the bordered terms (arguments and temporaries) at 128 and 512 texels of 16 slots, one light each,
+gave 14.0-14.3 KB per texel for 7 unknowns and 18.3-20.9 KB for 9 (134-145 B per slot and unknown); the rest is
+headroom."""
+
+
 def texel_bytes(slots: int, lights: int) -> int:
     """The bytes of one texel's arrays (:class:`._layout.Texels`, float64) and the fit's per-texel state (its
     unknowns, starts, costs and the tests' statistics: about 160 float64)."""
@@ -98,8 +114,8 @@ class TexelBands:
 
     def __init__(self, index: np.ndarray, shape: tuple, slots: int, bounds: Sequence[Tuple[int, int]],
                  loader: Callable[[int], Texels], keep: bool, residuals: int,
-                 collective: Collective = LOCAL, folder: Optional[str] = None):
-        self.index, self.shape, self.slots = np.asarray(index), tuple(shape), int(slots)
+                 collective: Collective = LOCAL, folder: Optional[str] = None, lights: int = 1):
+        self.index, self.shape, self.slots, self.lights = np.asarray(index), tuple(shape), int(slots), int(lights)
         self.bounds = [tuple(b) for b in bounds]
         self._loader, self.keep, self._kept = loader, keep, {}
         self.residuals = int(residuals)
@@ -110,7 +126,8 @@ class TexelBands:
     def of(cls, texels: Texels) -> "TexelBands":
         """Texels already in memory, as one band."""
         m = int(np.sum(texels.arrays["weight"] > 0))
-        bands = cls(texels.index, texels.shape, texels.slots, [(0, texels.count)], lambda i: texels, True, m)
+        bands = cls(texels.index, texels.shape, texels.slots, [(0, texels.count)], lambda i: texels, True, m,
+                    lights=texels.arrays["wi"].shape[2])
         bands._kept[0] = texels
         return bands
 
@@ -155,7 +172,7 @@ class TexelBands:
         log(f"texels: rows {y0}..{y1} of {h} in {len(rows)} bands of {band} rows"
             f" ({'kept' if keep else 'read again on every pass'})")
         return cls(np.concatenate(index), (h, w), slots, bounds, loader, keep, residuals, collective,
-                   str(desc.folder))
+                   str(desc.folder), lights)
 
     def __len__(self) -> int:
         return len(self.bounds)
