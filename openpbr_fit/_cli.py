@@ -165,17 +165,26 @@ def _cmd_fit_maps(args) -> int:
     if given:
         flags = ", ".join("--" + n.replace("_", "-") if n != "output" else "-o" for n in given)
         raise ValueError(f"{flags}: not used with --maps (the maps folder holds material.json and material.mtlx)")
+    smooth = _parse_smooth(args.smooth)
+    memory = parse_bytes(args.memory_budget) if args.memory_budget is not None else None
+    inputs = input_files(args.folder)
     # --distributed: every process fits its share of the rows; process 0 alone stages and writes the outputs
     # (jax.distributed starts before anything computes with JAX)
     collective = initialise() if args.distributed else None
-    smooth = _parse_smooth(args.smooth)
     if smooth is not None:
         Smoothing(smooth)  # (a bad name or value fails before anything is staged)
-    memory = parse_bytes(args.memory_budget) if args.memory_budget is not None else None
-    inputs = input_files(args.folder)
     lead = collective is None or collective.lead
     with (Outputs(force=args.force, inputs=inputs) if lead else contextlib.nullcontext()) as out:
-        staged = out.folder(args.maps, "--maps", is_maps_folder, MAPS_FOLDER) if lead else None
+        staged, problem = None, None
+        if lead:
+            try:
+                staged = out.folder(args.maps, "--maps", is_maps_folder, MAPS_FOLDER)
+            except (ValueError, OSError) as e:
+                problem = e
+        if collective is not None and not collective.all(problem is None):  # (the others stop with process 0)
+            raise problem or ValueError(f"--maps {args.maps}: process 0 could not stage the output (see its error)")
+        if problem is not None:
+            raise problem
         if not (args.no_cache or cache_disabled_by_environment()):
             enable_compilation_cache()
         bar = Bar() if not args.quiet and lead else None

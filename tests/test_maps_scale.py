@@ -20,7 +20,7 @@ import pytest
 
 import openpbr_fit as opf
 from openpbr_fit._maps import MaterialMaps
-from openpbr_fit._spatial import MemoryBudget
+from openpbr_fit._spatial import MapsConfig, MemoryBudget, SpatialSearch
 from openpbr_fit._spatial._bands import parse_bytes
 
 from test_maps_fit import _window_scene, _window_truth
@@ -37,11 +37,15 @@ def capture(tmp_path_factory):
     return opf.write_capture(folder / "capture", _window_truth(), folder / "scene.json", noise=0.01, seed=5)
 
 
+CONFIG = MapsConfig(search=SpatialSearch(texels=256))
+"""A search subset smaller than the capture: the whole capture's fit is then its own stage, over the bands."""
+
+
 @pytest.fixture(scope="module")
 def plain(capture):
     """The fit with every texel in memory (one band, kept)."""
     lines = []
-    result = opf.fit_maps(capture, structure="dielectric", log=lines.append)
+    result = opf.fit_maps(capture, structure="dielectric", log=lines.append, config=CONFIG)
     assert any("in 1 bands" in line and "kept" in line for line in lines), lines
     return result
 
@@ -53,7 +57,7 @@ def largest_difference(a: MaterialMaps, b: MaterialMaps) -> float:
 
 def test_a_capture_read_in_bands_on_every_pass_gives_the_fit_in_memory(capture, plain):
     lines = []
-    banded = opf.fit_maps(capture, structure="dielectric", log=lines.append,
+    banded = opf.fit_maps(capture, structure="dielectric", log=lines.append, config=CONFIG,
                           memory=MemoryBudget(band_rows=5, keep=False))
     assert any("in 5 bands of 5 rows (read again on every pass)" in line for line in lines), lines
     assert plain.metrics["shared_steps"] > 0  # (the shared sums over the bands were used)
@@ -76,7 +80,7 @@ sys.path.insert(0, {str(ROOT)!r})
 assert jax.local_device_count() == 2, jax.local_devices()
 import openpbr_fit as opf
 from openpbr_fit._spatial import MapsConfig, SpatialSolver
-cfg = MapsConfig(solver=SpatialSolver(devices=2))
+cfg = MapsConfig(solver=SpatialSolver(devices=2))  # (its search's subset is every texel: one tile shape to compile)
 r = opf.fit_maps({str(capture)!r}, structure="dielectric", config=cfg)
 r.save({str(tmp_path / 'two')!r})
 """
@@ -110,12 +114,42 @@ def test_two_processes_share_a_fit_and_the_first_writes_its_maps(capture, plain,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["maps"]  # (one output, nothing staged left behind)
 
 
+def test_bands_without_a_usable_pixel_are_left_out_and_the_rest_are_the_full_load(capture, tmp_path):
+    import shutil
+
+    import OpenImageIO as oiio
+
+    from openpbr_fit._spatial._bands import TexelBands
+    from openpbr_fit._spatial._layout import texels_of
+
+    folder = tmp_path / "masked"
+    shutil.copytree(capture, folder)
+    mask = np.full((24, 24, 1), 255, np.uint8)
+    mask[:7] = 0  # (the first band, rows 0-4, and two rows of the second are masked)
+    image = oiio.ImageBuf(mask)
+    assert image.write(str(folder / "mask.png"))
+    doc = json.loads((folder / "capture.json").read_text())
+    doc["mask"] = "mask.png"
+    (folder / "capture.json").write_text(json.dumps(doc))
+    bands = TexelBands.of_capture(folder, 0.01, MemoryBudget(band_rows=5, keep=False))
+    assert len(bands) == 4 and bands.count == 17 * 24 and bands.index.min() == 7 * 24
+    assert [b - a for a, b in bands.bounds] == [3 * 24, 5 * 24, 5 * 24, 4 * 24]
+    every = bands.take(np.arange(bands.count))
+    whole = texels_of(opf.load_capture(folder), 0.01)
+    assert np.array_equal(every.index, whole.index) and np.array_equal(every.present, whole.present)
+    for name, a in whole.arrays.items():  # (the weights' floors: a sum over the bands, not one mean)
+        np.testing.assert_allclose(every.arrays[name], a, rtol=1e-12, err_msg=name)
+
+
 def test_memory_budget_sizes_are_read_and_bad_ones_refused():
     assert parse_bytes("4G") == 4 * 2 ** 30 and parse_bytes("512m") == 512 * 2 ** 20
     assert parse_bytes("1.5GiB") == int(1.5 * 2 ** 30) and parse_bytes(str(2 ** 27)) == 2 ** 27
     for bad in ("lots", "4Q", "-1G", "10M", "nan"):
         with pytest.raises(ValueError, match="--memory-budget"):
             parse_bytes(bad)
+    for fields in ({"total": 1000}, {"kept": 0.0}, {"reading": 1.5}, {"band_rows": 0}):
+        with pytest.raises(ValueError, match="memory budget"):
+            MemoryBudget(**fields)
     band, keep = MemoryBudget(2 ** 30).plan(rows=2048, width=2048, slots=16, lights=1, read_bytes_per_row=2 ** 20)
     assert not keep and 1 <= band < 2048  # (2048² texels of 16 images do not fit 1 GiB)
     band, keep = MemoryBudget(2 ** 30).plan(rows=24, width=24, slots=16, lights=1, read_bytes_per_row=2 ** 12)

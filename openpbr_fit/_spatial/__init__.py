@@ -37,7 +37,7 @@ from .._parameters import PARAMETERS
 from .._reparam import as_python, to_constrained
 from ._candidate import (DEFAULT_MAPS, CandidateFit, SpatialKey, TexelStarts, heldout_costs, shared_free,
                          solve_candidate, solve_split)
-from ._determined import Undetermined, shared_inverse, texel_inverses, undetermined
+from ._determined import Undetermined, probes_of, range_scan, shared_inverse, texel_inverses, undetermined
 from ._bands import MemoryBudget, TexelBands
 from ._distributed import LOCAL, Collective
 from ._layout import Texels, texels_of
@@ -155,7 +155,8 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
     smoothing = smooth if isinstance(smooth, Smoothing) or smooth is None else Smoothing(smooth)
     budget = memory if isinstance(memory, MemoryBudget) else MemoryBudget(memory)
     bands, path = _bands_of(data, weight_floor, budget, every, say)
-    tile = budget.tile(bands.slots, bands.lights, MAX_UNKNOWNS, cfg.solver.tile)
+    tile = int(np.min(every.gather(np.asarray([budget.tile(bands.slots, bands.lights, MAX_UNKNOWNS,
+                                                            cfg.solver.tile)]))))  # (one size in every process)
     if tile < cfg.solver.tile:  # (the search's tiles as the fit's: the fit reuses the executables it compiled)
         cfg = replace(cfg, solver=replace(cfg.solver, tile=tile), search_solver=replace(cfg.search_solver, tile=tile))
         say(f"tiles of {tile} texels (the memory budget's)")
@@ -194,6 +195,12 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
             key = SpatialKey.parse(structure)
             first = solve_candidate(key, whole, whole_starts, est, cfg.solver, normals, jdt, masking, fixed)
             seen = {key: first}
+        if every.count > 1:  # (every process searched alike; should their arithmetic differ, process 0's holds)
+            label = every.first_text(key.label)
+            if not every.all(label == key.label):
+                raise RuntimeError(f"the processes' searches chose different structures ({label} in process 0, "
+                                   f"{key.label} in process {every.index}); expected the same hosts' arithmetic")
+            first.solution = first.solution._replace(q=every.first(first.solution.q))
         candidates = [{"structure": k.label, "training_cost": c.cost, "heldout_cost": c.heldout_cost,
                        **({"comparison": c.comparison} if c.comparison else {})} for k, c in seen.items()]
 
@@ -296,7 +303,7 @@ PER_TEXEL = ("block", "sensitivity", "block_inverse", "shared_gradient", "shared
 
 def _found(fit: CandidateFit, cfg: MapsConfig, precision: str) -> _Found:
     """The fit's :class:`_Found`: S summed over every part and process first (its inverse enters every texel's
-    covariance), then each part's own terms."""
+    covariance), then each part's own terms and its undetermined scan, in one pass."""
     parts, p, q = fit.parts, fit.solution.p, fit.solution.q
     m = parts.residuals()
     costs = parts.collective.gather(fit.solution.cost)
@@ -304,18 +311,22 @@ def _found(fit: CandidateFit, cfg: MapsConfig, precision: str) -> _Found:
     rcond, loading = cfg.uncertainty.rcond(precision), cfg.uncertainty.loading
     eq, _ = cfg.solver.sums(parts, p, q)
     inverse, unresolved = shared_inverse(eq.schur, rcond, loading)
-    var_u, texel_unresolved, wald_var, gq, cq = [], [], [], [], []
+    _, probes, masks = probes_of(fit.partition, q)
+    each = {k: [] for k in ("var_u", "unresolved", "wald", "gq", "cq", "flat")}
     for i in range(len(parts)):
-        e = cfg.solver.bordered(parts.tiles(i), p[parts.rows(i)], q, PER_TEXEL)
+        tiles, rows = parts.tiles(i), parts.rows(i)
+        e = cfg.solver.bordered(tiles, p[rows], q, PER_TEXEL)
         blocks, tu = texel_inverses(e.block, rcond, loading)
         cov = np.diagonal(blocks, axis1=1, axis2=2) + np.einsum("tpq,qr,tpr->tp", e.sensitivity, inverse,
                                                                  e.sensitivity)
-        var_u.append(sigma2 * np.maximum(cov, 0.0))
-        texel_unresolved.append(tu)
-        wald_var.append(np.diagonal(e.block_inverse, axis1=1, axis2=2))
-        gq.append(e.shared_gradient)
-        cq.append(e.shared_curvature)
-    var_u, texel_unresolved = np.concatenate(var_u), np.concatenate(texel_unresolved)
+        each["var_u"].append(sigma2 * np.maximum(cov, 0.0))
+        each["unresolved"].append(tu)
+        each["wald"].append(np.diagonal(e.block_inverse, axis1=1, axis2=2))
+        each["gq"].append(e.shared_gradient)
+        each["cq"].append(e.shared_curvature)
+        each["flat"].append(range_scan(tiles, p[rows], q, probes, masks) < cfg.significance)
+    joined = {k: np.concatenate(v) for k, v in each.items()}
+    var_u = joined["var_u"]
     variance = {}
     for n, sl in _columns(fit.partition.mapped).items():
         u = p[:, sl]
@@ -325,9 +336,9 @@ def _found(fit: CandidateFit, cfg: MapsConfig, precision: str) -> _Found:
         sl = slice(fit.partition.p_size - 2, fit.partition.p_size)
         slopes = p[:, sl]
         variance[NORMAL_MAP] = (var_u[:, sl].sum(1) / (1.0 + np.sum(slopes ** 2, axis=1)) ** 2)[:, None]
-    test = undetermined(parts, p, q, inverse, unresolved, variance, texel_unresolved, sigma2, cfg.significance)
-    return _Found(eq.schur, sigma2, m, variance, test, np.concatenate(wald_var), np.concatenate(gq),
-                  np.concatenate(cq))
+    test = undetermined(fit.partition, parts.collective, joined["flat"], p, q, inverse, unresolved, variance,
+                        joined["unresolved"], sigma2, cfg.significance)
+    return _Found(eq.schur, sigma2, m, variance, test, joined["wald"], joined["gq"], joined["cq"])
 
 
 def _decide(fit: CandidateFit, starts, est, cfg: MapsConfig, normals: bool, precision: str, masking: str, fixed,
@@ -412,7 +423,7 @@ def _tests(fit: CandidateFit, found: _Found, cfg: MapsConfig) -> Dict[str, Evide
             weight = every.sum(np.sum(1.0 / v, axis=0))
             centre = every.sum(np.sum(x / v, axis=0)) / np.where(weight > 0, weight, 1.0)
             e = decide("wald", wald(x, v, sigma2, centre=centre), sl.stop - sl.start)
-            out[n] = replace(e, undetermined=every.total(und.sum()) / max(every.total(len(und)), 1))
+            out[n] = replace(e, undetermined=found.test.shares[n])
     if fit.partition.normals:
         sl = slice(fit.partition.p_size - 2, fit.partition.p_size)
         out[NORMAL_MAP] = decide("wald", wald(p[:, sl], var[:, sl], sigma2, centre=np.zeros(2)), 2)
@@ -444,9 +455,9 @@ def _maps_of(fit: CandidateFit, found: _Found):
     for n in fit.partition.mapped:
         x, und = mapped[n].copy(), found.test.texels[n]
         sd = np.sqrt(found.variance[n]).reshape(x.shape)
-        if und.any():
-            x[und] = _mean_value(fit, n, und)
-            sd[und] = parameter_width(n, values)
+        fill = _mean_value(fit, n, und)  # (in every process: a sum over all of them)
+        x[und] = fill
+        sd[und] = parameter_width(n, values)
         x, sd = every.gather(x.astype(np.float32)), every.gather(sd.astype(np.float32))
         mean = np.mean(x.astype(float), axis=0)
         maps[n] = image(x, mean)
@@ -464,9 +475,9 @@ def _maps_of(fit: CandidateFit, found: _Found):
 
 def _undetermined_of(found: _Found) -> Dict[str, str]:
     """Every parameter the data leave undetermined (a map's: at how many of its texels), with why."""
-    out = {n: f"at {100 * float(u.mean()):.1f} % of the texels, whose whole range changes no sample by 0.1 % (or "
+    out = {n: f"at {100 * share:.1f} % of the texels, whose whole range changes no sample by 0.1 % (or "
               f"whose standard error at a residual of 0.1 % spans half its range)"
-           for n, u in found.test.texels.items() if u.any()}
+           for n, share in found.test.shares.items() if share > 0}
     out.update(found.test.shared)
     return out
 
@@ -476,11 +487,11 @@ def _undetermined_warnings(found: _Found, partition) -> List[str]:
     its texels or more."""
     out = [f"{n}: {why}; its value is the solve's, not a measurement"
            for n, why in found.test.shared.items()]
-    for n, u in found.test.texels.items():
-        if u.mean() >= 0.01:
-            filled = ("the mean of the texels that determine it" if not u.all() else
+    for n, share in found.test.shares.items():
+        if share >= 0.01:
+            filled = ("the mean of the texels that determine it" if share < 1.0 else
                       f"the specification's default {PARAMETERS[n].default}")
-            out.append(f"{n}: the data do not determine it at {100 * float(u.mean()):.1f} % of the texels; those "
+            out.append(f"{n}: the data do not determine it at {100 * share:.1f} % of the texels; those "
                        f"texels hold {filled}, and their standard error is its range's width")
     return out
 

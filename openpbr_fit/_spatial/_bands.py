@@ -24,6 +24,7 @@ from ._layout import Texels, texels_of
 
 __all__ = ["TexelBands", "MemoryBudget", "parse_bytes"]
 
+MIN_BYTES = 64 * 2 ** 20
 UNITS = {"": 1, "b": 1, "k": 2 ** 10, "kb": 2 ** 10, "m": 2 ** 20, "mb": 2 ** 20, "g": 2 ** 30, "gb": 2 ** 30,
          "t": 2 ** 40, "tb": 2 ** 40}
 
@@ -38,7 +39,9 @@ def parse_bytes(text, what: str = "--memory-budget") -> int:
     except (ValueError, KeyError):
         raise ValueError(f"{what}: {text!r} is not a size; expected a number of bytes with an optional unit "
                          "K, M, G or T (powers of 1024), e.g. 4G") from None
-    if not np.isfinite(value) or value < 64 * 2 ** 20:
+    if not np.isfinite(value):
+        raise ValueError(f"{what}: {text!r} is not a finite size; expected e.g. 4G")
+    if value < MIN_BYTES:
         raise ValueError(f"{what}: {text!r} is below 64 MiB; expected at least 64M")
     return int(value)
 
@@ -72,6 +75,16 @@ class MemoryBudget:
     keep: Optional[bool] = None
     """Whether every band is kept, where given (otherwise from the budget)."""
 
+    def __post_init__(self):
+        if self.total is not None and not (np.isfinite(self.total) and self.total >= MIN_BYTES):
+            raise ValueError(f"memory budget: {self.total!r} bytes; expected at least {MIN_BYTES} (64 MiB)")
+        for name in ("kept", "reading", "device"):
+            v = getattr(self, name)
+            if not 0.0 < v <= 1.0:
+                raise ValueError(f"memory budget: {name} {v!r}; expected a share in (0, 1]")
+        if self.band_rows is not None and int(self.band_rows) < 1:
+            raise ValueError(f"memory budget: band_rows {self.band_rows!r}; expected at least 1")
+
     def bytes(self) -> int:
         if self.total is not None:
             return int(self.total)
@@ -82,7 +95,8 @@ class MemoryBudget:
         """(rows per band, whether every band is kept) for a share of ``rows`` image rows of ``width`` texels."""
         budget = self.bytes()
         kept_per_row = width * texel_bytes(slots, lights)
-        keep = rows * kept_per_row <= self.kept * budget if self.keep is None else self.keep
+        # (kept: the first pass holds every band's samples until its texels are built, so both count)
+        keep = rows * (kept_per_row + read_bytes_per_row) <= self.kept * budget if self.keep is None else self.keep
         per_row = read_bytes_per_row + kept_per_row
         band = int(self.reading * budget // max(per_row, 1)) if self.band_rows is None else self.band_rows
         return max(1, min(rows, band)), keep
@@ -100,6 +114,36 @@ TILE_BYTES = 160
 texel steps and the bordered terms (arguments and temporaries) at 128 and 512 texels of 16 slots, one light each,
 gave 14.0-14.3 KB per texel for 7 unknowns and 18.3-20.9 KB for 9 (134-145 B per slot and unknown); the rest is
 headroom."""
+
+
+def _check_whole(desc, collective: Collective, count: float, lit: np.ndarray, signal: np.ndarray, mine: bool,
+                 share: Tuple[int, int]) -> None:
+    """The whole capture's checks, over every band and process (a band alone may be masked or dark): a usable
+    pixel, a light that reaches one, a positive value where it does, a pixel in every process's share; a warning
+    for each image that no light reaches."""
+    import warnings
+
+    from .._capture import CaptureWarning
+
+    if count == 0:
+        raise CaptureError(desc.json_path, "geometry", "no usable pixel in any image (the camera's rays miss the "
+                           "sample, or the mask or non-finite values drop every pixel); expected the sample in view")
+    if not lit.any():
+        raise CaptureError(desc.json_path, "images", "no light reaches the visible surface: at every used pixel "
+                           "every light is below the horizon (n . wi <= 0) or has zero illuminance; expected light "
+                           "directions from the surface towards the light that face the camera side")
+    if not signal.any():
+        raise CaptureError(desc.json_path, "images", "no lit pixel has a positive value (the images are black or "
+                           "negative where the lights reach the sample); expected a measurement")
+    if not collective.all(mine):
+        raise CaptureError(desc.json_path, "images", f"a process's share of the rows has no usable pixel (this "
+                           f"process's: rows {share[0]}..{share[1]}); expected fewer processes, or the sample in "
+                           "view in every share")
+    for k in np.flatnonzero(lit == 0):
+        if desc.images[k].lights:
+            warnings.warn(f"{desc.json_path}: images[{k}]: no light of this image reaches a used pixel (all below "
+                          "the horizon or zero); light directions point from the surface towards the light",
+                          CaptureWarning, stacklevel=3)
 
 
 def texel_bytes(slots: int, lights: int) -> int:
@@ -121,6 +165,7 @@ class TexelBands:
         self.residuals = int(residuals)
         """The residuals (weighted channels of present samples) of this process's texels."""
         self.collective, self.folder = collective, folder
+        self._total: Optional[int] = None
 
     @classmethod
     def of(cls, texels: Texels) -> "TexelBands":
@@ -144,23 +189,27 @@ class TexelBands:
         band, keep = budget.plan(y1 - y0, w, slots, lights, read_per_row)
         edges = list(range(y0, y1, band)) + [y1]
         rows = [(a, b) for a, b in zip(edges[:-1], edges[1:])]
-        index, sums, count, lit, kept = [], np.zeros(3), 0, 0, {}
-        for i, r in enumerate(rows):  # (the first pass: the texels, and the sums of the weights' floors)
+        index, used, sums, count, kept = [], [], np.zeros(3), 0, {}
+        lit, signal = np.zeros(slots), np.zeros(slots)  # (per image: samples a light reaches, and bright ones)
+        for r in rows:  # (the first pass: the texels, and the sums of the weights' floors)
             s = load_capture(folder, rows=r)
-            obs = np.abs(np.asarray(s.observed, dtype=float))
-            sums, count = sums + obs.sum(axis=0), count + len(obs)
-            lit += int(np.any(np.asarray(s.illuminance) > 0, axis=(1, 2)).sum())
+            if not len(s.pixel):
+                continue  # (a band with no usable pixel: masked, or off the sample)
+            obs = np.asarray(s.observed, dtype=float)
+            sums, count = sums + np.abs(obs).sum(axis=0), count + len(obs)
+            reached = np.any(np.asarray(s.illuminance) > 0, axis=(1, 2))
+            image = np.asarray(s.image, dtype=np.int64)
+            lit += np.bincount(image[reached], minlength=slots)
+            signal += np.bincount(image[reached & np.any(obs > 0, axis=1)], minlength=slots)
             index.append(np.unique(np.asarray(s.pixel, dtype=np.int64)))
+            used.append(r)
             if keep:
-                kept[i] = s
+                kept[len(used) - 1] = s
+        _check_whole(desc, collective, collective.total(count), collective.sum(lit), collective.sum(signal),
+                     len(index) > 0, (y0, y1))
         residuals = 3 * count  # (every present sample's three channels have a positive weight)
         sums, count = collective.sum(sums), int(collective.total(count))
-        if count == 0:
-            raise CaptureError(desc.json_path, "images", "no usable pixel in any image; expected the sample in view")
-        if not collective.total(lit):
-            raise CaptureError(desc.json_path, "images", "no light reaches the visible surface: at every used pixel "
-                               "every light is below the horizon or has zero illuminance; expected lights that face "
-                               "the sample")
+        rows = used
         floor = weight_floor * sums / count + 1e-6
         sizes = np.cumsum([0] + [len(x) for x in index])
         bounds = [(int(a), int(b)) for a, b in zip(sizes[:-1], sizes[1:])]
@@ -221,7 +270,10 @@ class TexelBands:
         return Texels(c.gather(local.index), self.shape, arrays, present, np.full(present.shape, -1, np.int64))
 
     def total_count(self) -> int:
-        return int(self.collective.total(self.count))
+        """The texels of every process (summed once, in every process alike)."""
+        if self._total is None:
+            self._total = int(self.collective.total(self.count))
+        return self._total
 
 
 def concatenate(parts: List[Texels], shape: tuple) -> Texels:

@@ -211,7 +211,8 @@ def solve_candidate(key: SpatialKey, texels: Union[Texels, TexelBands], starts: 
         q0 = np.asarray(shared_start, dtype=float)
     else:
         new_layers = tuple(k for k in key.layers if parent is None or k not in parent.key.layers)
-        q0 = _best_on_grid(new_layers, partition, begin, free, parts.single(), starts_of(0)[0], solver)
+        tiles = parts.single()
+        q0 = _best_on_grid(new_layers, partition, begin, free, tiles, starts_of(tiles.texels)[0], solver)
     box = tuple(np.asarray(b, dtype=float) for b in partition.shared.box())
     sol = solver.solve(parts, starts_of, q0, box, progress)
     return CandidateFit(key, partition, structure, values, sol, parts)
@@ -241,13 +242,13 @@ def _set_up(values, mapped, free, bands: TexelBands, solver: SpatialSolver, norm
 
 
 def _starts_of(partition: TexelPartition, key: SpatialKey, bands: TexelBands, starts: Starts, begin):
-    """Band i's start vectors (:func:`texel_starts`), from given starts (one band) or computed from its texels."""
+    """A band's start vectors from its texels (:func:`texel_starts`), from given starts (one band) or computed."""
     if isinstance(starts, TexelStarts):
         if len(bands) != 1:
             raise ValueError("the texels' starts are given for one band; expected how to compute them per band")
         given = texel_starts(partition, key, starts, begin)
-        return lambda i: given
-    return lambda i: texel_starts(partition, key, starts(bands.texels(i)), begin)
+        return lambda texels: given
+    return lambda texels: texel_starts(partition, key, starts(texels), begin)
 
 
 def _best_on_grid(layers: Sequence[str], partition: TexelPartition, values: Mapping[str, Any], free: Sequence[str],

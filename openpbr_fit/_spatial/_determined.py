@@ -41,6 +41,8 @@ class Undetermined(NamedTuple):
     """Shared free parameter -> why the data do not determine it."""
     shared_std: Dict[str, object]
     """Shared free parameter -> its standard error (a float, or three for a colour)."""
+    shares: Dict[str, float]
+    """Mapped parameter -> the share of every process's texels where the data do not determine it."""
 
 
 def probes_of(partition: TexelPartition, q: np.ndarray) -> Tuple[List[str], np.ndarray, np.ndarray]:
@@ -111,18 +113,15 @@ def shared_inverse(schur: np.ndarray, rcond: float, loading: float) -> Tuple[np.
     return covariance(schur, rcond, loading)
 
 
-def undetermined(parts, p: np.ndarray, q: np.ndarray, inverse: np.ndarray, unresolved: np.ndarray,
-                 texel_variance: Dict[str, np.ndarray], texel_unresolved: np.ndarray, sigma2: float,
-                 significance: float) -> Undetermined:
-    """The test (see the module) at (p, q): ``texel_variance`` holds each mapped parameter's variance per
-    texel and channel, in its own units, at σ² = ``sigma2``, and ``texel_unresolved`` (T, P) the entries of p
-    that load on a direction of their texel's block that the data do not resolve (:func:`texel_inverses`);
-    ``inverse`` and ``unresolved``: :func:`shared_inverse` of S at (p, q); ``parts``: the texels'
-    (:class:`._solver.Parts`)."""
-    partition: TexelPartition = parts.partition
-    names, probes, masks = probes_of(partition, q)
-    flat = np.concatenate([range_scan(parts.tiles(i), p[parts.rows(i)], q, probes, masks)
-                           for i in range(len(parts))]) < significance
+def undetermined(partition: TexelPartition, collective, flat: np.ndarray, p: np.ndarray, q: np.ndarray,
+                 inverse: np.ndarray, unresolved: np.ndarray, texel_variance: Dict[str, np.ndarray],
+                 texel_unresolved: np.ndarray, sigma2: float, significance: float) -> Undetermined:
+    """The test (see the module) at (p, q): ``flat`` (T, J) whether each probe set of :func:`probes_of` changes
+    no residual of the texel by ``significance`` (:func:`range_scan`); ``texel_variance`` holds each mapped
+    parameter's variance per texel and channel, in its own units, at σ² = ``sigma2``, and ``texel_unresolved``
+    (T, P) the entries of p that load on a direction of their texel's block that the data do not resolve
+    (:func:`texel_inverses`); ``inverse`` and ``unresolved``: :func:`shared_inverse` of S at (p, q); a shared
+    value's scan holds over every process (``collective``)."""
     level = max(sigma2, significance ** 2) / sigma2
     values = jax.tree_util.tree_map(np.asarray, partition.shared.unpack(jnp.asarray(q)))
     texels, i = {}, 0
@@ -133,6 +132,8 @@ def undetermined(parts, p: np.ndarray, q: np.ndarray, inverse: np.ndarray, unres
                      | np.any(texel_unresolved[:, i:i + c], axis=1))
         i += c
     shared, shared_std = {}, {}
+    n_map = len(partition.mapped)
+    flat_everywhere = [bool(collective.all(np.all(flat[:, n_map + j]))) for j in range(len(partition.shared.free))]
     if partition.q_size:
         dxdu = np.asarray(jax.jvp(lambda u: jnp.concatenate([jnp.ravel(jnp.asarray(v)) for v in
                                                                _free_values(partition, u)]),
@@ -147,10 +148,11 @@ def undetermined(parts, p: np.ndarray, q: np.ndarray, inverse: np.ndarray, unres
             wide = np.any(sd[sl] * math.sqrt(level) > 0.5 * parameter_width(n, values))
             if unresolved[sl].any():
                 shared[n] = "it trades off against other shared values in a combination that the data do not resolve"
-            elif bool(parts.collective.all(np.all(flat[:, len(partition.mapped) + j]))) or wide:
+            elif flat_everywhere[j] or wide:
                 shared[n] = ("the data barely constrain it (its standard error at a residual of 0.1 % spans half "
                              "its range, or its whole range changes no sample by 0.1 %)")
-    return Undetermined(texels, shared, shared_std)
+    shares = {n: collective.total(u.sum()) / max(collective.total(len(u)), 1) for n, u in texels.items()}
+    return Undetermined(texels, shared, shared_std, shares)
 
 
 def _free_values(partition: TexelPartition, u):

@@ -17,7 +17,7 @@ Open MPI).  It must run before anything else touches JAX.
 from __future__ import annotations
 
 import os
-from typing import Optional, Tuple
+from typing import Tuple
 
 import numpy as np
 
@@ -67,6 +67,18 @@ class Collective:
             out = out + part
         return out
 
+    def first(self, x) -> np.ndarray:
+        """Process 0's ``x`` (every process the same shape) in every process: where the processes' own
+        arithmetic on the same sums could differ in the last bits (another host's BLAS), the one value they use."""
+        x = np.asarray(x)
+        return x if self.count == 1 else self._stack(x)[0]
+
+    def first_text(self, text: str) -> str:
+        """Process 0's ``text`` in every process."""
+        data = np.frombuffer(str(text).encode("utf-8"), dtype=np.uint8)
+        every = self.gather(data) if self.count > 1 else data
+        return bytes(every[:int(self.gather(np.asarray([len(data)]))[0])] if self.count > 1 else every).decode()
+
     def total(self, x) -> float:
         return float(self.sum(np.asarray(float(x))))
 
@@ -106,9 +118,18 @@ def initialise(timeout_s: int = 300) -> Collective:
     if address and (count is None or index is None):
         raise ValueError("--distributed: JAX_COORDINATOR_ADDRESS is set but not JAX_NUM_PROCESSES and "
                          "JAX_PROCESS_ID; expected all three (or none, where Slurm or Open MPI set them)")
+    if address:
+        try:
+            count, index = int(count), int(index)
+        except ValueError:
+            raise ValueError(f"--distributed: JAX_NUM_PROCESSES={count!r}, JAX_PROCESS_ID={index!r}; expected "
+                             "integers, 0 <= JAX_PROCESS_ID < JAX_NUM_PROCESSES") from None
+        if not 0 <= index < count:
+            raise ValueError(f"--distributed: JAX_PROCESS_ID={index} with JAX_NUM_PROCESSES={count}; expected "
+                             "0 <= JAX_PROCESS_ID < JAX_NUM_PROCESSES")
     try:
         if address:
-            jax.distributed.initialize(address, int(count), int(index), initialization_timeout=timeout_s)
+            jax.distributed.initialize(address, count, index, initialization_timeout=timeout_s)
         else:
             jax.distributed.initialize(initialization_timeout=timeout_s)
     except (ValueError, RuntimeError) as e:
@@ -123,8 +144,3 @@ def row_share(height: int, collective: Collective) -> Tuple[int, int]:
     n, i = collective.count, collective.index
     return (height * i) // n, (height * (i + 1)) // n
 
-
-def process_count() -> Optional[int]:
-    import jax
-
-    return jax.process_count()

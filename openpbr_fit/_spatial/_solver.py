@@ -40,10 +40,11 @@ class Tiles:
     tile's texels spread over ``devices`` (:mod:`._devices`: the size then a multiple of their number)."""
 
     def __init__(self, texels: Texels, partition: TexelPartition, structure: Structure, size: int, dtype,
-                 devices: Optional[Devices] = None):
+                 devices: Optional[Devices] = None, shrink: bool = True):
         self.texels, self.partition, self.structure, self.dtype = texels, partition, structure, dtype
         self.devices = devices if devices is not None else Devices.of(1)
-        self.size = self.devices.tile_size(max(1, min(size, texels.count)))
+        # (shrink: no larger than the texels; a band of a larger fit keeps the fit's size, and so its executables)
+        self.size = self.devices.tile_size(max(1, min(size, texels.count) if shrink else size))
         lo, hi = partition.p_box()
         self.p_lo, self.p_hi = device_array(lo, dtype), device_array(hi, dtype)
 
@@ -130,7 +131,10 @@ class Parts:
         return self.bands.rows(i)
 
     def tiles(self, i: int) -> Tiles:
-        return Tiles(self.bands.texels(i), self.partition, self.structure, self.size, self.dtype, self.devices)
+        """Band i's tiles, of the size of every band's and every process's (no larger than all the texels
+        together: the search's subset of that many compiled the same executables)."""
+        return Tiles(self.bands.texels(i), self.partition, self.structure,
+                     min(self.size, max(self.bands.total_count(), 1)), self.dtype, self.devices, shrink=False)
 
     def residuals(self) -> int:
         """The residuals over every process's texels."""
@@ -275,24 +279,25 @@ class SpatialSolver:
         summed = {f: parts.collective.sum(sum(getattr(e, f) for e in each)) for f in Normal.SUMMED}
         return Normal(**summed), each
 
-    def multistart_parts(self, parts: Parts, starts_of: Callable[[int], List[np.ndarray]], q: np.ndarray,
+    def multistart_parts(self, parts: Parts, starts_of: Callable[[Texels], List[np.ndarray]], q: np.ndarray,
                          progress: Optional[Callable] = None):
         """:meth:`multistart` part by part: (p, cost, converged, texel steps run)."""
         p, cost, conv, steps = [], [], [], 0
         k, done = None, 0
         for i in range(len(parts)):
-            starts = starts_of(i)
+            tiles = parts.tiles(i)
+            starts = starts_of(tiles.texels)
             k = len(starts)
             step = None if progress is None else (lambda d, t, base=done: progress(base + d, parts.count * k))
-            out = self.multistart(parts.tiles(i), starts, q, step)
+            out = self.multistart(tiles, starts, q, step)
             done += len(starts[0]) * k
             p.append(out[0]), cost.append(out[1]), conv.append(out[2])
             steps += out[3]
         return np.concatenate(p), np.concatenate(cost), np.concatenate(conv), steps
 
-    def solve(self, parts: Parts, starts_of: Callable[[int], List[np.ndarray]], q: np.ndarray, q_box,
+    def solve(self, parts: Parts, starts_of: Callable[[Texels], List[np.ndarray]], q: np.ndarray, q_box,
               progress: Optional[Callable] = None) -> SpatialSolution:
-        """The whole problem from the texels' starts (``starts_of(i)``: part i's, each (T_i, P); the inner solve
+        """The whole problem from the texels' starts (``starts_of(texels)``: a part's, each (T_i, P); the inner solve
         keeps each texel's best) and q: shared steps while they lower the total cost (:meth:`shared_steps`); then,
         up to ``restarts`` times, the texels far costlier than the median solved again from their starts and their
         own p at the new q, and shared steps again where that lowered the cost by more than ``outer_rtol``
@@ -316,9 +321,10 @@ class SpatialSolver:
                     w = rows[worse[rows]]
                     if not len(w):
                         continue
-                    sub = parts.tiles(i).of(w - rows[0])
-                    p_w, cost_w, conv_w, more, _ = self.multistart(sub, [x[w - rows[0]] for x in starts_of(i)]
-                                                                   + [p[w]], q)
+                    tiles = parts.tiles(i)
+                    sub = tiles.of(w - rows[0])
+                    p_w, cost_w, conv_w, more, _ = self.multistart(sub, [x[w - rows[0]] for x in
+                                                                         starts_of(tiles.texels)] + [p[w]], q)
                     steps += more
                     p[w], cost[w], conv[w] = p_w, cost_w, conv_w
                 if before - every.total(cost.sum()) <= self.outer_rtol * before:
@@ -348,7 +354,7 @@ class SpatialSolver:
             a = s + np.diag(mu * d + 1e-12 * max(d.mean(), 1e-30))
             if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
                 break
-            dq = -np.linalg.lstsq(a, b, rcond=None)[0]
+            dq = every.first(-np.linalg.lstsq(a, b, rcond=None)[0])  # (process 0's: one q in every process)
             total = every.total(cost.sum())
             promised = -(b @ dq + 0.5 * dq @ s @ dq)
             if promised <= self.outer_rtol * total or total <= self.floor_cost * m:
