@@ -35,6 +35,7 @@ SECTIONS: Dict[str, str] = {
     "svbrdf-alternatives": "maps.md",
     "svbrdf-smoothing": "maps.md",
     "svbrdf-scale-out": "maps.md",
+    "svbrdf-gpu": "maps.md",
 }
 
 

@@ -18,7 +18,7 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .._capture import CaptureError, capture_bytes, load_capture, read_capture_description
+from .._capture import CaptureError, _available_memory, capture_bytes, load_capture, read_capture_description
 from ._distributed import LOCAL, Collective, row_share
 from ._layout import Texels, texels_of
 
@@ -44,18 +44,6 @@ def parse_bytes(text, what: str = "--memory-budget") -> int:
     if value < MIN_BYTES:
         raise ValueError(f"{what}: {text!r} is below 64 MiB; expected at least 64M")
     return int(value)
-
-
-def machine_memory() -> Optional[int]:
-    """Bytes of memory available now (Linux's MemAvailable), or None where unknown."""
-    try:
-        with open("/proc/meminfo", encoding="ascii") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    return None
 
 
 @dataclass(frozen=True)
@@ -88,7 +76,7 @@ class MemoryBudget:
     def bytes(self) -> int:
         if self.total is not None:
             return int(self.total)
-        have = machine_memory()
+        have = _available_memory()
         return int(0.5 * have) if have else 4 * 2 ** 30
 
     def plan(self, rows: int, width: int, slots: int, lights: int, read_bytes_per_row: float) -> Tuple[int, bool]:
