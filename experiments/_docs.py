@@ -168,8 +168,24 @@ def _headline_measured() -> Optional[str]:
             "[docs/fitting.md](docs/fitting.md#measured-materials).")
 
 
+def _headline_maps_scale() -> Optional[str]:
+    text = read_section("svbrdf-scale-out", DOCS / "maps.md")
+    rows = _first_table(text or "")
+    if not rows:
+        return None
+    rows = _columns(rows, ["run", "texels", "cold wall", "warm wall", "peak RSS", "colour ok", "roughness ok",
+                           "normal ok"],
+                    keep=lambda r: "tiles of" not in r.get("run", "") and "CPU devices" not in r.get("run", ""))
+    return (_table(rows) + "\n\nSpatially varying fits (`opf.fit_maps`, which `openpbr-fit fit FOLDER --maps OUT` "
+            "runs; dielectric given, normals fitted, 16 lights, 2 CPU cores; cold: compiles included, warm: a second "
+            "fit in the same process); ok: the share of texels within 0.01 of the "
+            "truth (1° for the normal). Written by `experiments/svbrdf_scaling.py --scale-out`; devices, tile sizes "
+            "and the rest in [docs/maps.md](docs/maps.md#scale-out).")
+
+
 HEADLINES = {"headline-reference": _headline_reference, "headline-fit-time": _headline_fit_time,
-             "headline-error-vs-runtime": _headline_error_vs_runtime, "headline-measured": _headline_measured}
+             "headline-error-vs-runtime": _headline_error_vs_runtime, "headline-measured": _headline_measured,
+             "headline-maps-scale": _headline_maps_scale}
 
 
 def write_headlines() -> List[str]:

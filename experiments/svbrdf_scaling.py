@@ -325,8 +325,12 @@ def scale_table(rows) -> str:
                    f"{r['peak_rss_mb']:.0f} MB | {r['rmse']:.2g} | {pct(r, 'base_color_ok')} | "
                    f"{pct(r, 'specular_roughness_ok')} | {pct(r, 'normal_ok')} |")
     big = [r for r in rows if r["kind"] == "budget"]
-    note = (f"  The {big[0]['setting']} capture took {big[0]['render_s']:.0f} s to render (not in the table)."
-            if big else "")
+    note = ""
+    if big:
+        b = big[0]
+        note = (f"  The {int(round(b['texels'] ** 0.5))}² capture took {b['render_s']:.0f} s to render (not in "
+                f"the table); its fit read the capture in bands again on every pass, and its peak RSS of "
+                f"{b['peak_rss_mb']:.0f} MB includes the truth's maps, loaded after the fit to score it.")
     side = int(round(rows[0]["texels"] ** 0.5))
     return ("\n".join(out) + f"\n\nThe relief (`sv_relief`, dielectric given, normals fitted) at {side}² under 16 lights "
             "but the last row; each run in a fresh process on this machine (2 CPU cores, float32, no compilation cache): "
