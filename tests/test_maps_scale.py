@@ -141,6 +141,11 @@ def test_bands_without_a_usable_pixel_are_left_out_and_the_rest_are_the_full_loa
         np.testing.assert_allclose(every.arrays[name], a, rtol=1e-12, err_msg=name)
 
 
+def test_the_smoothness_prior_is_refused_where_the_bands_are_read_again(capture):
+    with pytest.raises(ValueError, match="smoothness prior needs every texel .* read again on every pass"):
+        opf.fit_maps(capture, structure="dielectric", smooth=0.01, memory=MemoryBudget(band_rows=5, keep=False))
+
+
 def test_memory_budget_sizes_are_read_and_bad_ones_refused():
     assert parse_bytes("4G") == 4 * 2 ** 30 and parse_bytes("512m") == 512 * 2 ** 20
     assert parse_bytes("1.5GiB") == int(1.5 * 2 ** 30) and parse_bytes(str(2 ** 27)) == 2 ** 27

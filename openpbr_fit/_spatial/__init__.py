@@ -160,10 +160,12 @@ def fit_maps(data, *, structure: str = "auto", normals: Optional[bool] = None, f
     if tile < cfg.solver.tile:  # (the search's tiles as the fit's: the fit reuses the executables it compiled)
         cfg = replace(cfg, solver=replace(cfg.solver, tile=tile), search_solver=replace(cfg.search_solver, tile=tile))
         say(f"tiles of {tile} texels (the memory budget's)")
-    if smoothing is not None and (len(bands) > 1 or every.count > 1):
+    if smoothing is not None and (not bands.keep or every.count > 1):
+        why = f"shared by {every.count} processes" if every.count > 1 else "read again on every pass"
         raise ValueError(f"--smooth: the smoothness prior needs every texel in one process's memory; this capture "
-                         f"is fitted in {len(bands)} bands over {every.count} processes (raise --memory-budget, "
-                         "or fit without --distributed)")
+                         f"is {why} (raise --memory-budget, or fit without --distributed)")
+    if smoothing is not None and len(bands) > 1:  # (kept bands joined: the prior's neighbours cross their edges)
+        bands = TexelBands.of(bands.take(np.arange(bands.count)))
     if normals is None:
         normals = not _has_normal_maps(path)
     jdt = jnp.float64 if dtype == "float64" else jnp.float32
