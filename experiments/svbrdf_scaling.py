@@ -198,7 +198,7 @@ def _child(code: str, env: dict, timeout: float = 7200) -> dict:
                "\nrecord['peak_rss_mb'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0\n"
                "print(json.dumps(record))\n")
     proc = subprocess.run([sys.executable, "-c", wrapped], capture_output=True, text=True, timeout=timeout,
-                          env={**os.environ, "OPENPBR_FIT_NO_CACHE": "1", "JAX_PLATFORMS": "cpu", **env})  # (--gpu: "")
+                          env={**os.environ, "OPENPBR_FIT_NO_CACHE": "1", "JAX_PLATFORMS": "cpu", **env})
     if proc.returncode:
         raise RuntimeError(proc.stderr[-3000:])
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -361,7 +361,7 @@ def gpu(out: Path, sizes, docs: bool) -> str:
                 r = _child(_fit(folder, fits=2 if size == sizes[0] else 1), {"JAX_PLATFORMS": "", **env})
                 rows.append(dict(kind="backend", setting=f"{size}² on {name}", **r))
                 print(rows[-1], file=sys.stderr, flush=True)
-    text = scale_table(rows) .split("\n\nThe relief")[0] + (
+    text = scale_table(rows).split("\n\nThe relief")[0] + (
         f"\n\nThe relief (`sv_relief`, dielectric given, normals fitted) under 16 lights on this machine's default "
         f"backend ({platform}) and, at {sizes[0]}², on its CPU; each run in a fresh process, float32, no "
         "compilation cache.  Written by `experiments/svbrdf_scaling.py --gpu`.")

@@ -1157,6 +1157,13 @@ def _lights(desc: CaptureDescription, k: int, geom: PixelGeometry, idx: np.ndarr
     return wi, ill, lig
 
 
+NO_LIGHT = ("no light reaches the visible surface: at every used pixel every light is below the horizon (n . wi <= 0) "
+            "or has zero illuminance; expected light directions from the surface towards the light that face the "
+            "camera side")
+NO_SIGNAL = ("no lit pixel has a positive value (the images are black or negative where the lights reach the "
+             "sample); expected a measurement")
+
+
 def load_capture(folder: Union[str, os.PathLike], rows: tuple[int, int] | None = None) -> Samples:
     """Read a capture folder into :class:`Samples` (see the module docstring for the layout).
 
@@ -1248,13 +1255,9 @@ def load_capture(folder: Union[str, os.PathLike], rows: tuple[int, int] | None =
             raise CaptureError(desc.json_path, "geometry", f"no usable pixel: dropped {counts} (miss = the camera "
                                "rays miss the sample or hit it from behind); expected the sample in view")
         if not any_lit:
-            raise CaptureError(desc.json_path, "images", "no light reaches the visible surface: at every used "
-                               "pixel every light is below the horizon (n . wi <= 0) or has zero illuminance; "
-                               "expected light directions from the surface towards the light that face the camera "
-                               "side")
+            raise CaptureError(desc.json_path, "images", NO_LIGHT)
         if not any_signal:
-            raise CaptureError(desc.json_path, "images", "no lit pixel has a positive value (the images are black "
-                               "or negative where the lights reach the sample); expected a measurement")
+            raise CaptureError(desc.json_path, "images", NO_SIGNAL)
         for k in unlit_images:
             warnings.warn(f"{desc.json_path}: images[{k}]: no light of this image reaches a used pixel "
                           "(all below the horizon or zero); light directions point from the surface "

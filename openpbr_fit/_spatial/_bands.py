@@ -18,7 +18,8 @@ from typing import Callable, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .._capture import CaptureError, _available_memory, capture_bytes, load_capture, read_capture_description
+from .._capture import (NO_LIGHT, NO_SIGNAL, CaptureError, _available_memory, capture_bytes, load_capture,
+                        read_capture_description)
 from ._distributed import LOCAL, Collective, row_share
 from ._layout import Texels, texels_of
 
@@ -89,7 +90,6 @@ class MemoryBudget:
         band = int(self.reading * budget // max(per_row, 1)) if self.band_rows is None else self.band_rows
         return max(1, min(rows, band)), keep
 
-
     def tile(self, slots: int, lights: int, unknowns: int, wanted: int) -> int:
         """The texels per tile (at most ``wanted``) whose work on the device takes at most ``device`` of the
         budget (:data:`TILE_BYTES` per texel, slot, light and unknown)."""
@@ -99,9 +99,8 @@ class MemoryBudget:
 
 TILE_BYTES = 160
 """A tile's device memory per texel, per slot, light and unknown (plus one), in bytes: XLA's memory analysis of the
-texel steps and the bordered terms (arguments and temporaries) at 128 and 512 texels of 16 slots, one light each,
-gave 14.0-14.3 KB per texel for 7 unknowns and 18.3-20.9 KB for 9 (134-145 B per slot and unknown); the rest is
-headroom."""
+texel steps and the bordered terms (arguments and temporaries; ``experiments/tile_memory.py``) gave 112-134 B for
+tiles of 128 and 512 texels of 16 slots and one light, with 7 and 9 unknowns; the rest is headroom."""
 
 
 def _check_whole(desc, collective: Collective, count: float, lit: np.ndarray, signal: np.ndarray, mine: bool,
@@ -117,12 +116,9 @@ def _check_whole(desc, collective: Collective, count: float, lit: np.ndarray, si
         raise CaptureError(desc.json_path, "geometry", "no usable pixel in any image (the camera's rays miss the "
                            "sample, or the mask or non-finite values drop every pixel); expected the sample in view")
     if not lit.any():
-        raise CaptureError(desc.json_path, "images", "no light reaches the visible surface: at every used pixel "
-                           "every light is below the horizon (n . wi <= 0) or has zero illuminance; expected light "
-                           "directions from the surface towards the light that face the camera side")
+        raise CaptureError(desc.json_path, "images", NO_LIGHT)
     if not signal.any():
-        raise CaptureError(desc.json_path, "images", "no lit pixel has a positive value (the images are black or "
-                           "negative where the lights reach the sample); expected a measurement")
+        raise CaptureError(desc.json_path, "images", NO_SIGNAL)
     if not collective.all(mine):
         raise CaptureError(desc.json_path, "images", f"a process's share of the rows has no usable pixel (this "
                            f"process's: rows {share[0]}..{share[1]}); expected fewer processes, or the sample in "

@@ -75,9 +75,11 @@ class Collective:
 
     def first_text(self, text: str) -> str:
         """Process 0's ``text`` in every process."""
+        if self.count == 1:
+            return str(text)
         data = np.frombuffer(str(text).encode("utf-8"), dtype=np.uint8)
-        every = self.gather(data) if self.count > 1 else data
-        return bytes(every[:int(self.gather(np.asarray([len(data)]))[0])] if self.count > 1 else every).decode()
+        length = int(self.gather(np.asarray([len(data)]))[0])
+        return bytes(self.gather(data)[:length]).decode("utf-8")
 
     def total(self, x) -> float:
         return float(self.sum(np.asarray(float(x))))
